@@ -1,0 +1,44 @@
+"""The one exception hierarchy of handctl.
+
+Every expected failure (bad config, unreadable session, unplugged device, failed calibration)
+raises a subclass of :class:`HandctlError`. The CLI turns it into a one-line message and a
+non-zero exit code; anything else is a bug and keeps its traceback.
+"""
+
+from __future__ import annotations
+
+
+class HandctlError(Exception):
+    """Base class of every error a user can cause or meet in normal use."""
+
+    exit_code: int = 1
+
+
+class ConfigError(HandctlError):
+    """A configuration file or override is invalid (unknown key, wrong type, out of range)."""
+
+    exit_code = 2
+
+
+class SessionFormatError(HandctlError):
+    """A session file is missing, not MCAP, truncated beyond recovery or has unexpected content."""
+
+    exit_code = 3
+
+
+class DeviceError(HandctlError):
+    """A device could not be opened, stopped answering or sent malformed data."""
+
+    exit_code = 4
+
+
+class CalibrationError(HandctlError):
+    """A calibration step lacks the data it needs or did not converge."""
+
+    exit_code = 5
+
+
+class ShapeError(HandctlError, ValueError):
+    """An array argument has the wrong shape, dtype or non-finite values."""
+
+    exit_code = 6
