@@ -1,0 +1,1 @@
+"""The ``handctl`` command line: thin typer commands over library calls."""

@@ -1,0 +1,34 @@
+"""Console output shared by the commands: one rich console, a progress bar helper."""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Callable, Iterator
+
+from rich.console import Console
+
+console = Console(stderr=True, highlight=False)
+
+
+@contextlib.contextmanager
+def progress_bar(label: str, *, enabled: bool = True) -> Iterator[Callable[[float, float], None]]:
+    """A progress bar over seconds of data; yields ``update(done_s, total_s)`` (total 0: open-ended)."""
+    if not enabled:
+        yield lambda done, total: None
+        return
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn(f"{label}"),
+        BarColumn(),
+        TextColumn("{task.completed:.1f}/{task.total:.0f} s"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    ) as progress:
+        task = progress.add_task(label, total=None)
+
+        def update(done_s: float, total_s: float) -> None:
+            progress.update(task, completed=done_s, total=total_s or None)
+
+        yield update

@@ -1,0 +1,75 @@
+"""Entry point of the ``handctl`` command.
+
+Commands stay thin: parse options, build a config, call one library function, map the outcome to
+an exit code. Expected failures (:class:`~handctl.errors.HandctlError`) become one line on stderr;
+library imports happen inside the commands so that ``handctl --help`` starts at once.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import typer
+
+from handctl import __version__
+from handctl.cli import calibrate, eval as eval_cmd, inspect, record, recover, train
+
+app = typer.Typer(
+    name="handctl",
+    help="Multi-sensor hand tracking: record, calibrate, train and evaluate a glove + IMU + "
+    "depth-camera rig (simulated or real).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"handctl {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    version: bool = typer.Option(
+        False, "--version", callback=_version, is_eager=True, help="Print the version and exit."
+    ),
+) -> None:
+    """Multi-sensor hand tracking toolkit."""
+
+
+for module in (record, inspect, recover, calibrate, train, eval_cmd):
+    module.register(app)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the CLI; returns the exit code (HandctlError -> one line on stderr, its exit code)."""
+    from handctl.errors import HandctlError
+
+    try:
+        rc = app(args=argv, prog_name="handctl", standalone_mode=False)
+    except HandctlError as exc:
+        typer.echo(f"error: {exc}", err=True)
+        return exc.exit_code
+    except typer.Exit as exc:
+        return int(exc.exit_code or 0)
+    except typer.Abort:
+        typer.echo("aborted", err=True)
+        return 130
+    except KeyboardInterrupt:
+        typer.echo("interrupted", err=True)
+        return 130
+    except Exception as exc:  # click usage errors carry their own exit code and message
+        import click
+
+        if isinstance(exc, click.ClickException):
+            exc.show()
+            return exc.exit_code
+        raise
+    return rc if isinstance(rc, int) else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

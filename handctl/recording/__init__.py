@@ -1,0 +1,1 @@
+"""Recording takes: the recorder, its clock and device health."""
