@@ -1,0 +1,391 @@
+"""Read a session file back as typed samples, time-ordered by log time across topics.
+
+The reader needs the file's summary section (written when the recorder closes the file). A
+truncated file (recorder killed, disk full) has none; the reader then refuses with a message
+that names ``handctl recover``, which rebuilds a complete, indexed file from every complete chunk.
+It does not fall back to a linear scan, because a silent partial read of a take that looks whole
+is worse than a clear refusal.
+
+Per-topic statistics (count, first and last log time, gaps) come from the Message Index records
+after each chunk, so :meth:`SessionReader.topics` and :meth:`SessionReader.log_times` do not
+decompress any data. Files without message indexes (other writers) fall back to one scan.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import struct
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from types import TracebackType
+from typing import Any, BinaryIO, NamedTuple
+
+import numpy as np
+from mcap.exceptions import McapError
+from mcap.reader import SeekingReader
+from mcap.records import Channel, Schema
+from mcap.summary import Summary
+
+from handctl.errors import HandctlError, SessionFormatError
+from handctl.session.mcapfile import MAGIC
+from handctl.session.messages import MESSAGE_ENCODING, decode, message_type_named
+from handctl.session.samples import SampleValue
+
+__all__ = ["Sample", "SessionReader", "TopicInfo"]
+
+_FOOTER_SIZE = 1 + 8 + 8 + 8 + 4
+_INDEX_RECORD = struct.Struct("<BQHI")
+
+
+class Sample(NamedTuple):
+    """One message of a session: where it was logged, when, and its typed value."""
+
+    topic: str
+    log_time_ns: int
+    value: SampleValue
+
+
+@dataclass(frozen=True, slots=True)
+class TopicInfo:
+    """What a session holds on one topic.
+
+    Attributes
+    ----------
+    message_type : str
+        ROS type name, e.g. ``"sensor_msgs/msg/Imu"``.
+    count : int
+        Number of messages.
+    first_log_time_ns, last_log_time_ns : int or None
+        Earliest and latest log time, ns (None when ``count`` is 0).
+    """
+
+    message_type: str
+    count: int
+    first_log_time_ns: int | None
+    last_log_time_ns: int | None
+
+
+def _recover_hint(path: Path) -> str:
+    return f"run `handctl recover {path} <repaired.mcap>` to rebuild its index"
+
+
+class SessionReader:
+    """Reads one session file.
+
+    Opens on ``with`` or on first use; :meth:`close` releases the file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The MCAP file.
+
+    Raises
+    ------
+    SessionFormatError
+        (on open) The file is missing, unreadable, not MCAP, or truncated.
+    """
+
+    def __init__(self, path: str | os.PathLike[str]) -> None:
+        self._path = Path(path)
+        self._file: BinaryIO | None = None
+        self._mcap: SeekingReader | None = None
+        self._summary: Summary | None = None
+        self._log_times: dict[str, np.ndarray] | None = None
+
+    # --- lifecycle ----------------------------------------------------------------------------
+
+    @property
+    def path(self) -> Path:
+        """The session file."""
+        return self._path
+
+    def open(self) -> SessionReader:
+        """Open the file and read its summary (a no-op when already open)."""
+        if self._mcap is not None:
+            return self
+        path = self._path
+        if not path.exists():
+            raise SessionFormatError(f"session {path} does not exist")
+        if path.is_dir():
+            raise SessionFormatError(f"{path} is a folder, not an MCAP session file")
+        try:
+            file = open(path, "rb")  # noqa: SIM115
+        except OSError as exc:
+            raise SessionFormatError(f"cannot read {path}: {exc.strerror or exc}") from None
+        try:
+            self._mcap, self._summary = self._check_and_read_summary(file)
+        except BaseException:
+            file.close()
+            raise
+        self._file = file
+        return self
+
+    def close(self) -> None:
+        """Close the file. Idempotent."""
+        if self._file is not None:
+            self._file.close()
+        self._file, self._mcap, self._summary, self._log_times = None, None, None, None
+
+    def __enter__(self) -> SessionReader:
+        return self.open()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    def _check_and_read_summary(self, file: BinaryIO) -> tuple[SeekingReader, Summary]:
+        path = self._path
+        size = os.fstat(file.fileno()).st_size
+        head = file.read(len(MAGIC))
+        if head != MAGIC:
+            what = "is empty" if size == 0 else "is not an MCAP file"
+            raise SessionFormatError(f"{path.name} {what}")
+        if size < 2 * len(MAGIC) + _FOOTER_SIZE:
+            raise SessionFormatError(f"{path.name} is truncated (no footer); {_recover_hint(path)}")
+        file.seek(-len(MAGIC), io.SEEK_END)
+        if file.read(len(MAGIC)) != MAGIC:
+            raise SessionFormatError(
+                f"{path.name} is truncated (no footer: the recorder did not close it); "
+                f"{_recover_hint(path)}"
+            )
+        try:
+            file.seek(0)
+            mcap = SeekingReader(file)
+            summary = mcap.get_summary()
+        except (McapError, struct.error, ValueError, UnicodeDecodeError, EOFError) as exc:
+            raise SessionFormatError(
+                f"{path.name} has a damaged footer or summary ({exc}); {_recover_hint(path)}"
+            ) from None
+        if summary is None:
+            raise SessionFormatError(f"{path.name} has no summary section; {_recover_hint(path)}")
+        return mcap, summary
+
+    def _require(self) -> tuple[SeekingReader, Summary]:
+        if self._mcap is None:
+            self.open()
+        assert self._mcap is not None and self._summary is not None
+        return self._mcap, self._summary
+
+    # --- what the file holds ------------------------------------------------------------------
+
+    def _channels_by_topic(self) -> dict[str, list[Channel]]:
+        _, summary = self._require()
+        topics: dict[str, list[Channel]] = {}
+        for channel in summary.channels.values():
+            topics.setdefault(channel.topic, []).append(channel)
+        return topics
+
+    def _type_name(self, channel: Channel) -> str:
+        _, summary = self._require()
+        schema: Schema | None = summary.schemas.get(channel.schema_id)
+        return "" if schema is None else schema.name
+
+    def topics(self) -> dict[str, TopicInfo]:
+        """Every topic of the file with its message type, count and log-time span."""
+        log_times = self._all_log_times()
+        out: dict[str, TopicInfo] = {}
+        for topic, channels in self._channels_by_topic().items():
+            times = log_times.get(topic, np.empty(0, np.int64))
+            out[topic] = TopicInfo(
+                message_type=self._type_name(channels[0]),
+                count=int(times.size),
+                first_log_time_ns=int(times[0]) if times.size else None,
+                last_log_time_ns=int(times[-1]) if times.size else None,
+            )
+        return out
+
+    def log_times(self, topic: str) -> np.ndarray:
+        """Sorted log times of every message on ``topic``.
+
+        Returns
+        -------
+        np.ndarray, shape (N,), int64
+            Log times, ns (read-only).
+
+        Raises
+        ------
+        SessionFormatError
+            The topic is not in the file.
+        """
+        times = self._all_log_times()
+        if topic not in self._channels_by_topic():
+            raise SessionFormatError(f"{self._path.name} has no topic {topic}")
+        return times.get(topic, np.empty(0, np.int64))
+
+    def _all_log_times(self) -> dict[str, np.ndarray]:
+        if self._log_times is not None:
+            return self._log_times
+        mcap, summary = self._require()
+        per_channel: dict[int, list[np.ndarray]] = {}
+        try:
+            indexed = bool(summary.chunk_indexes) and all(
+                c.message_index_length > 0 for c in summary.chunk_indexes
+            )
+            if indexed:
+                for chunk in summary.chunk_indexes:
+                    for channel_id, times in self._chunk_log_times(chunk).items():
+                        per_channel.setdefault(channel_id, []).append(times)
+            else:
+                # No message indexes (another writer, or unchunked): one pass over the data.
+                scanned: dict[int, list[int]] = {}
+                for _, channel, message in mcap.iter_messages(log_time_order=False):
+                    scanned.setdefault(channel.id, []).append(message.log_time)
+                per_channel = {k: [np.asarray(v, np.int64)] for k, v in scanned.items()}
+        except (McapError, struct.error, ValueError, EOFError) as exc:
+            raise SessionFormatError(f"{self._path.name} is damaged: {exc}") from None
+        out: dict[str, np.ndarray] = {}
+        for topic, channels in self._channels_by_topic().items():
+            parts = [p for c in channels for p in per_channel.get(c.id, [])]
+            times = np.sort(np.concatenate(parts)) if parts else np.empty(0, np.int64)
+            times.flags.writeable = False
+            out[topic] = times
+        self._log_times = out
+        return out
+
+    def _chunk_log_times(self, chunk: Any) -> dict[int, np.ndarray]:
+        assert self._file is not None
+        # The spec puts a chunk's message indexes right after it; the offsets say exactly where.
+        start = min(chunk.message_index_offsets.values(), default=0) or (
+            chunk.chunk_start_offset + chunk.chunk_length
+        )
+        self._file.seek(start)
+        data = self._file.read(chunk.message_index_length)
+        out: dict[int, np.ndarray] = {}
+        pos = 0
+        while pos + _INDEX_RECORD.size <= len(data):
+            opcode, length, channel_id, pairs_length = _INDEX_RECORD.unpack_from(data, pos)
+            if opcode != 0x07 or pos + 9 + length > len(data):
+                raise SessionFormatError(f"{self._path.name} has a damaged message index")
+            pairs = np.frombuffer(
+                data, dtype="<u8", count=pairs_length // 8, offset=pos + _INDEX_RECORD.size
+            )
+            out[channel_id] = pairs[0::2].astype(np.int64)
+            pos += 9 + length
+        return out
+
+    def metadata(self) -> dict[str, dict[str, str]]:
+        """Every metadata record by name (if a name repeats, the last record wins)."""
+        mcap, _ = self._require()
+        try:
+            return {record.name: dict(record.metadata) for record in mcap.iter_metadata()}
+        except (McapError, struct.error, ValueError, EOFError) as exc:
+            raise SessionFormatError(f"{self._path.name} has damaged metadata: {exc}") from None
+
+    def json_metadata(self, name: str) -> dict[str, Any]:
+        """A metadata record written with ``add_json_metadata``, its values decoded from JSON.
+
+        Raises
+        ------
+        SessionFormatError
+            No record of that name, or a value that is not JSON.
+        """
+        records = self.metadata()
+        if name not in records:
+            raise SessionFormatError(
+                f"{self._path.name} has no metadata {name!r} (it has: "
+                f"{', '.join(sorted(records)) or 'none'})"
+            )
+        out: dict[str, Any] = {}
+        for key, value in records[name].items():
+            try:
+                out[key] = json.loads(value)
+            except json.JSONDecodeError:
+                raise SessionFormatError(
+                    f"metadata {name!r} of {self._path.name}: value of {key!r} is not JSON"
+                ) from None
+        return out
+
+    # --- samples ------------------------------------------------------------------------------
+
+    def samples(
+        self,
+        topics: Iterable[str] | None = None,
+        start_ns: int | None = None,
+        end_ns: int | None = None,
+    ) -> Iterator[Sample]:
+        """Samples in log-time order across topics (file order among equal log times).
+
+        Parameters
+        ----------
+        topics : iterable of str, optional
+            Only these topics; names absent from the file are ignored (a session without colour
+            or truth topics simply yields none). Default: every topic whose type handctl reads.
+        start_ns, end_ns : int, optional
+            Half-open log-time window ``[start_ns, end_ns)``, ns.
+
+        Raises
+        ------
+        SessionFormatError
+            A requested topic has a type handctl does not read, or the data is damaged.
+        """
+        mcap, _ = self._require()
+        by_topic = self._channels_by_topic()
+        if topics is None:
+            wanted = [t for t, chans in by_topic.items() if self._readable(chans[0])]
+        else:
+            wanted = [t for t in dict.fromkeys(topics) if t in by_topic]
+            for topic in wanted:
+                for channel in by_topic[topic]:
+                    if not self._readable(channel):
+                        raise SessionFormatError(
+                            f"topic {topic} of {self._path.name} has type "
+                            f"{self._type_name(channel) or '(none)'} with encoding "
+                            f"{channel.message_encoding!r}, which handctl does not read"
+                        )
+        if not wanted:
+            return iter(())
+        return self._iter_samples(mcap, wanted, start_ns, end_ns)
+
+    def _iter_samples(
+        self, mcap: SeekingReader, topics: list[str], start_ns: int | None, end_ns: int | None
+    ) -> Iterator[Sample]:
+        messages = mcap.iter_messages(
+            topics=topics, log_time_order=True, starting_at=start_ns, ending_before=end_ns
+        )
+        try:
+            for schema, channel, message in messages:
+                type_name = "" if schema is None else schema.name
+                try:
+                    value = decode(type_name, message.data, message.log_time)
+                except SessionFormatError as exc:
+                    raise SessionFormatError(
+                        f"{self._path.name}, topic {channel.topic} at {message.log_time} ns: {exc}"
+                    ) from None
+                yield Sample(channel.topic, message.log_time, value)
+        except HandctlError:
+            raise
+        except (McapError, struct.error, ValueError, EOFError) as exc:
+            raise SessionFormatError(f"{self._path.name} is damaged: {exc}") from None
+        except Exception as exc:
+            # zstandard and lz4 raise their own error classes for a corrupt chunk.
+            if type(exc).__module__.split(".")[0] in ("zstandard", "zstd", "lz4"):
+                raise SessionFormatError(f"{self._path.name} has a corrupt chunk: {exc}") from None
+            raise
+
+    def samples_of(self, topic: str) -> Iterator[Sample]:
+        """Samples of one topic, in log-time order.
+
+        Raises
+        ------
+        SessionFormatError
+            The topic is not in the file (unlike :meth:`samples`, which filters silently).
+        """
+        if topic not in self._channels_by_topic():
+            raise SessionFormatError(
+                f"{self._path.name} has no topic {topic} (it has: "
+                f"{', '.join(sorted(self._channels_by_topic())) or 'none'})"
+            )
+        return self.samples([topic])
+
+    def _readable(self, channel: Channel) -> bool:
+        return (
+            channel.message_encoding == MESSAGE_ENCODING
+            and message_type_named(self._type_name(channel)) is not None
+        )
