@@ -21,14 +21,15 @@ def progress_bar(label: str, *, enabled: bool = True) -> Iterator[Callable[[floa
     with Progress(
         TextColumn(f"{label}"),
         BarColumn(),
-        TextColumn("{task.completed:.1f}/{task.total:.0f} s"),
+        TextColumn("{task.fields[done]}"),
         TimeElapsedColumn(),
         console=console,
         transient=False,
     ) as progress:
-        task = progress.add_task(label, total=None)
+        task = progress.add_task(label, total=None, done="")
 
         def update(done_s: float, total_s: float) -> None:
-            progress.update(task, completed=done_s, total=total_s or None)
+            done = f"{done_s:.1f}/{total_s:.0f} s" if total_s else f"{done_s:.1f} s"
+            progress.update(task, completed=done_s, total=total_s or None, done=done)
 
         yield update

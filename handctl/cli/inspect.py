@@ -15,9 +15,20 @@ def register(app: typer.Typer) -> None:
 def inspect(
     file: Path = typer.Argument(..., help="Session file (.mcap)."),
     as_json: bool = typer.Option(False, "--json", help="Print JSON instead of a table."),
+    snapshots: Path | None = typer.Option(
+        None, "--snapshots", help="Also write depth frames spread over the take as PNGs here."
+    ),
+    count: int = typer.Option(8, "--count", help="Number of depth snapshots."),
 ) -> None:
     """Show topics (type, count, rate, largest gap), duration and metadata of a session."""
     from handctl.session.inspect import summarize
+
+    if snapshots is not None:
+        from handctl.cli._console import console
+        from handctl.session.preview import depth_snapshots
+
+        files = depth_snapshots(file, snapshots, count)
+        console.print(f"wrote {len(files) - 1} depth snapshots and {files[-1]}")
 
     summary = summarize(file).to_dict()
     if as_json:

@@ -45,30 +45,25 @@ for module in (record, inspect, recover, calibrate, train, eval_cmd):
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Run the CLI; returns the exit code (HandctlError -> one line on stderr, its exit code)."""
+    """Run the CLI; returns the exit code (HandctlError -> one line on stderr, its exit code).
+
+    typer handles usage errors itself (message and exit status 2); everything a user can cause
+    beyond that is a :class:`~handctl.errors.HandctlError`, reported here in one line.
+    """
     from handctl.errors import HandctlError
 
     try:
-        rc = app(args=argv, prog_name="handctl", standalone_mode=False)
+        app(args=argv, prog_name="handctl")
+    except SystemExit as exc:
+        code = exc.code
+        return code if isinstance(code, int) else (0 if code is None else 1)
     except HandctlError as exc:
         typer.echo(f"error: {exc}", err=True)
         return exc.exit_code
-    except typer.Exit as exc:
-        return int(exc.exit_code or 0)
-    except typer.Abort:
-        typer.echo("aborted", err=True)
-        return 130
     except KeyboardInterrupt:
         typer.echo("interrupted", err=True)
         return 130
-    except Exception as exc:  # click usage errors carry their own exit code and message
-        import click
-
-        if isinstance(exc, click.ClickException):
-            exc.show()
-            return exc.exit_code
-        raise
-    return rc if isinstance(rc, int) else 0
+    return 0
 
 
 if __name__ == "__main__":

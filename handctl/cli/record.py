@@ -31,6 +31,7 @@ def record(
     overrides: list[str] = typer.Option(
         [], "--set", help="Override a rig setting, e.g. --set devices.glove.rate_hz=90."
     ),
+    force: bool = typer.Option(False, "--force", "-f", help="Overwrite an existing output file."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Record a take into one MCAP session file."""
@@ -51,7 +52,7 @@ def record(
     path = out if out is not None else default_session_path(Path("sessions"), who, what)
 
     with progress_bar("recording", enabled=not quiet) as update:
-        recorder = Recorder(rig_cfg, path, realtime=realtime, progress=update,
+        recorder = Recorder(rig_cfg, path, realtime=realtime, overwrite=force, progress=update,
                             log=lambda msg: console.print(f"[yellow]{msg}[/]"))
         report = recorder.run()
     faults = sum(len(d["faults"]) for d in report.devices.values())

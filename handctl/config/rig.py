@@ -28,7 +28,8 @@ class SimConfig:
     )
     seed: int = doc_field(0, "seed of the motion and the sensor noise (same name+seed, same take)")
     icvl_dir: str = doc_field(
-        "", "folder of ICVL label files driving the fingers; empty: ../shared/data/icvl if present"
+        "auto", "ICVL label folder driving the fingers; auto: ../shared/data/icvl beside the "
+        "checkout if present; empty: synthetic finger motion"
     )
 
 
@@ -119,6 +120,12 @@ def rig_to_mapping(rig: RigConfig) -> dict[str, Any]:
 def rig_to_toml(rig: RigConfig, header: str = "") -> str:
     """The rig as documented TOML (what ``configs/rig/sim.toml`` holds)."""
     return dump_toml(rig, header=header)
+
+
+SIM_RIG_HEADER = """The simulated rig (what `handctl record` uses without --rig).
+
+Generated from handctl.config.rig.sim_rig(); tests/config/test_rig.py keeps the two identical.
+Copy this file to make a rig of your own; each setting is documented on the line below it."""
 
 
 def sim_rig() -> RigConfig:

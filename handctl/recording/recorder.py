@@ -64,6 +64,10 @@ class Recorder:
         Pace simulated devices as a live rig would; real devices are always real time.
     extra_metadata
         More metadata records (name -> JSON-able dict), e.g. from the CLI.
+    overwrite
+        Replace an existing output file instead of refusing to.
+    progress, log
+        Called with progress (seconds recorded, seconds planned) and with device messages.
     """
 
     def __init__(
@@ -73,6 +77,7 @@ class Recorder:
         *,
         realtime: bool = False,
         extra_metadata: dict[str, dict[str, Any]] | None = None,
+        overwrite: bool = False,
         progress: ProgressFn | None = None,
         log: LogFn | None = None,
     ) -> None:
@@ -80,10 +85,12 @@ class Recorder:
         self.out = Path(out)
         self.realtime = realtime
         self.extra_metadata = extra_metadata or {}
+        self.overwrite = overwrite
         self._progress = progress
         self._log = log or (lambda msg: None)
         self._stop = threading.Event()
         self._interrupted = False
+        self._crash: BaseException | None = None
 
     def stop(self) -> None:
         """Ask the take to end cleanly (what Ctrl-C and SIGTERM do); the file stays complete."""
@@ -112,8 +119,19 @@ class Recorder:
             self.out,
             chunk_size=self.rig.recorder.chunk_size_kib * 1024,
             flush_interval_s=self.rig.recorder.flush_interval_s,
+            overwrite=self.overwrite,
         )
-        writer.open()
+        writer.open()  # an unwritable path fails here, before any device work
+        try:
+            # Device metadata builds shared services (the simulated world): a bad scenario or
+            # subject fails here, and then leaves no half-made file behind.
+            records: dict[str, dict[str, Any]] = {}
+            for device in devices.values():
+                records.update(device.session_metadata())
+        except BaseException:
+            writer.close()
+            self.out.unlink(missing_ok=True)
+            raise
         counts: dict[str, int] = {}
         threads: list[threading.Thread] = []
         t_wall0 = time.monotonic()
@@ -122,12 +140,7 @@ class Recorder:
         try:
             writer.add_json_metadata("session", self._session_record(clock))
             writer.add_metadata("rig_config", {"toml": rig_to_toml(self.rig)})
-            for name, record in self.extra_metadata.items():
-                writer.add_json_metadata(name, record)
-            records: dict[str, dict[str, Any]] = {}
-            for device in devices.values():
-                records.update(device.session_metadata())
-            for name, record in records.items():
+            for name, record in {**records, **self.extra_metadata}.items():
                 writer.add_json_metadata(name, record)
 
             for name, device in devices.items():
@@ -191,6 +204,8 @@ class Recorder:
             restore()
         if self._progress is not None:
             self._progress(recorded_s, duration_s)
+        if self._crash is not None:
+            raise self._crash
         return RecordingReport(
             path=self.out, duration_s=recorded_s, wall_s=time.monotonic() - t_wall0,
             messages=counts, devices=devices_report, interrupted=self._interrupted,
@@ -237,8 +252,11 @@ class Recorder:
                     try:
                         device.connect()
                     except DeviceError as exc:
-                        fault = fault or self._fault(health, clock, f"connect failed: {exc}")
-                        self._stop.wait(RECONNECT_BACKOFF_S[min(attempt, 4)])
+                        if fault is None:
+                            fault = self._fault(health, clock, f"connect failed: {exc}")
+                        elif attempt == 0:
+                            self._log(f"{health.name}: reconnect failed: {exc} (retrying)")
+                        self._stop.wait(RECONNECT_BACKOFF_S[min(attempt, len(RECONNECT_BACKOFF_S) - 1)])
                         attempt += 1
                         continue
                     if fault is not None:
@@ -262,6 +280,12 @@ class Recorder:
                     return
                 if batch:
                     self._put(batches, batch, health)
+        except Exception as exc:
+            # Not a device fault but a bug or a bad setting: end the take cleanly, then let
+            # run() raise it in the main thread.
+            self._fault(health, clock, f"stopped: {exc}")
+            self._crash = exc
+            self._stop.set()
         finally:
             device.disconnect()
 

@@ -69,7 +69,7 @@ class TopicInfo:
 
 
 def _recover_hint(path: Path) -> str:
-    return f"run `handctl recover {path} <repaired.mcap>` to rebuild its index"
+    return f"run `handctl recover {path}` to rebuild its index"
 
 
 class SessionReader:

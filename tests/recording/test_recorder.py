@@ -99,9 +99,13 @@ def test_fault_is_reported_and_the_rest_goes_on(tmp_path: Path) -> None:
     logs: list[str] = []
     report = Recorder(rig, tmp_path / "t.mcap", log=logs.append).run()
     assert report.messages == {"/imu/flaky": 60, "/imu/steady": 60}
+    # One outage, one fault: the failed reconnects belong to it and its gap covers them.
     faults = report.devices["flaky"]["faults"]
-    assert [f["message"] for f in faults][:2] == ["bus error", "connect failed: unplugged"]
+    assert [f["message"] for f in faults] == ["bus error"]
+    assert faults[0]["gap_s"] >= 0.29  # the first two back-off waits, 0.1 + 0.2 s
+    assert report.devices["steady"]["faults"] == []
     assert any("bus error" in line for line in logs)
+    assert any("reconnect failed: unplugged" in line for line in logs)
     assert any("back after" in line for line in logs)
     with SessionReader(tmp_path / "t.mcap") as reader:
         assert reader.json_metadata("recording")["devices"]["flaky"]["faults"]

@@ -1,0 +1,57 @@
+"""A recorder killed with SIGKILL mid-take loses at most about a second; recover restores the rest."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from handctl.cli.main import main
+from handctl.session.reader import SessionReader
+
+
+def test_sigkill_loses_at_most_about_a_second(tmp_path: Path,
+                                              capsys: "pytest.CaptureFixture[str]") -> None:  # noqa: F821
+    take = tmp_path / "killed.mcap"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "handctl.cli.main", "record", "--quiet", "--realtime",
+         "--scenario", "free", "--duration", "60", "--set", "sim.icvl_dir=''",
+         "--out", str(take)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+    )
+    try:
+        # Wait until the take has really started (some data on disk), then record a while.
+        deadline = time.monotonic() + 60
+        while (not take.exists() or take.stat().st_size < 200_000) and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
+            time.sleep(0.1)
+        time.sleep(3.0)
+        killed_at_ns = time.time_ns()
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+
+    # The truncated file is refused with a hint, in one line.
+    assert main(["inspect", str(take)]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "handctl recover" in err[0]
+
+    fixed = tmp_path / "fixed.mcap"
+    assert main(["recover", str(take), "--out", str(fixed)]) == 0
+    with SessionReader(fixed) as reader:
+        topics = reader.topics()
+        last = max(info.last_log_time_ns or 0 for info in topics.values())
+        first = min(info.first_log_time_ns or 0 for info in topics.values())
+        assert "session" in reader.metadata() and "truth" in reader.metadata()
+    # Log times are the host's clock in --realtime mode: at most ~1 s (flush interval, plus the
+    # camera's capture latency) may be missing at the end.
+    lost_s = (killed_at_ns - last) * 1e-9
+    assert lost_s < 1.5, lost_s
+    assert (last - first) * 1e-9 > 2.0
+    assert topics["/imu/head"].count > 150
+    assert topics["/camera/depth/image_raw"].count > 45
