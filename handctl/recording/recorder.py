@@ -196,7 +196,7 @@ class Recorder:
                     "duration_s": round(recorded_s, 6),
                     "wall_s": round(time.monotonic() - t_wall0, 3),
                     "interrupted": self._interrupted,
-                    "messages": counts,
+                    "messages": dict(sorted(counts.items())),
                     "devices": devices_report,
                 },
             )

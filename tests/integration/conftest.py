@@ -5,17 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
-
-from handctl.cli.main import main
-
-PROTOCOL_S = 24.0
-
-
-def record(path: Path, *args: str) -> Path:
-    """Record a take through the CLI (no progress bar); fails the test on a non-zero exit."""
-    rc = main(["record", "--quiet", "--out", str(path), *args])
-    assert rc == 0, f"handctl record {' '.join(args)} exited {rc}"
-    return path
+from takes import PROTOCOL_S, record
 
 
 @pytest.fixture(scope="session")

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from .conftest import record
+from takes import record
 
 VOLATILE = {("session", "started_at_ns"), ("recording", "wall_s")}
 
