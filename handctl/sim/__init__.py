@@ -1,0 +1,1 @@
+"""The simulated rig: subjects, motion, sensor models and renderers that produce sessions."""
