@@ -1,3 +1,3 @@
-"""handctl: multi-sensor hand tracking with a stretch glove, three IMUs and a head-mounted depth camera."""
+"""handctl: hand tracking with a stretch glove, three IMUs and a head-mounted depth camera."""
 
 __version__ = "0.1.0"

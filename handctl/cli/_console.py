@@ -12,7 +12,7 @@ console = Console(stderr=True, highlight=False)
 
 @contextlib.contextmanager
 def progress_bar(label: str, *, enabled: bool = True) -> Iterator[Callable[[float, float], None]]:
-    """A progress bar over seconds of data; yields ``update(done_s, total_s)`` (total 0: open-ended)."""
+    """A progress bar over seconds of data; yields ``update(done_s, total_s)`` (0: open-ended)."""
     if not enabled:
         yield lambda done, total: None
         return

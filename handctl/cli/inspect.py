@@ -39,12 +39,22 @@ def inspect(
     from handctl.cli._console import console
 
     table = Table(title=f"{file} — {summary['duration_s']:.2f} s")
-    for col, justify in (("topic", "left"), ("type", "left"), ("count", "right"),
-                         ("rate Hz", "right"), ("max gap s", "right")):
+    for col, justify in (
+        ("topic", "left"),
+        ("type", "left"),
+        ("count", "right"),
+        ("rate Hz", "right"),
+        ("max gap s", "right"),
+    ):
         table.add_column(col, justify=justify)  # type: ignore[arg-type]
     for topic, info in sorted(summary["topics"].items()):
-        table.add_row(topic, info["type"], str(info["count"]), f"{info['rate_hz']:.2f}",
-                      f"{info['max_gap_s']:.3f}")
+        table.add_row(
+            topic,
+            info["type"],
+            str(info["count"]),
+            f"{info['rate_hz']:.2f}",
+            f"{info['max_gap_s']:.3f}",
+        )
     out = console.__class__(highlight=False)
     out.print(table)
     for name, record in sorted(summary["metadata"].items()):

@@ -12,7 +12,8 @@ import sys
 import typer
 
 from handctl import __version__
-from handctl.cli import calibrate, eval as eval_cmd, inspect, record, recover, train
+from handctl.cli import calibrate, inspect, record, recover, train
+from handctl.cli import eval as eval_cmd
 
 app = typer.Typer(
     name="handctl",

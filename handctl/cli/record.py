@@ -13,8 +13,9 @@ def register(app: typer.Typer) -> None:
 
 def record(
     rig: Path | None = typer.Option(
-        None, "--rig", help="Rig file (TOML); default: the built-in simulated rig "
-        "(configs/rig/sim.toml)."
+        None,
+        "--rig",
+        help="Rig file (TOML); default: the built-in simulated rig (configs/rig/sim.toml).",
     ),
     scenario: str | None = typer.Option(
         None, "--scenario", help="Simulated motion: npose, free, occlusion, apriltag, protocol."
@@ -41,8 +42,12 @@ def record(
     from handctl.recording.recorder import Recorder
 
     sets = list(overrides)
-    for key, value in (("sim.scenario", scenario), ("sim.subject", subject), ("sim.seed", seed),
-                       ("recorder.duration_s", duration)):
+    for key, value in (
+        ("sim.scenario", scenario),
+        ("sim.subject", subject),
+        ("sim.seed", seed),
+        ("recorder.duration_s", duration),
+    ):
         if value is not None:
             sets.append(f"{key}={value!r}" if isinstance(value, str) else f"{key}={value}")
     rig_cfg = load_rig(rig, sets)
@@ -52,8 +57,14 @@ def record(
     path = out if out is not None else default_session_path(Path("sessions"), who, what)
 
     with progress_bar("recording", enabled=not quiet) as update:
-        recorder = Recorder(rig_cfg, path, realtime=realtime, overwrite=force, progress=update,
-                            log=lambda msg: console.print(f"[yellow]{msg}[/]"))
+        recorder = Recorder(
+            rig_cfg,
+            path,
+            realtime=realtime,
+            overwrite=force,
+            progress=update,
+            log=lambda msg: console.print(f"[yellow]{msg}[/]"),
+        )
         report = recorder.run()
     faults = sum(len(d["faults"]) for d in report.devices.values())
     dropped = sum(int(d["dropped"]) for d in report.devices.values())

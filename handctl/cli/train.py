@@ -6,8 +6,9 @@ import typer
 
 
 def register(app: typer.Typer) -> None:
-    app.command("train", context_settings={"allow_extra_args": True,
-                                           "ignore_unknown_options": True})(train)
+    app.command(
+        "train", context_settings={"allow_extra_args": True, "ignore_unknown_options": True}
+    )(train)
 
 
 def train(

@@ -9,12 +9,13 @@ from __future__ import annotations
 
 import dataclasses
 import difflib
-import tomllib
 import types
 import typing
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
+
+import tomllib
 
 from handctl.errors import ConfigError
 
@@ -110,8 +111,10 @@ def _convert(tp: Any, value: Any, key: str, resolvers: Mapping[type, Resolver]) 
         if origin is tuple and args and args[-1] is not Ellipsis:
             if len(args) != len(value):
                 raise ConfigError(f"{key}: expected {len(args)} values, got {len(value)}")
-            items = [_convert(a, v, f"{key}[{i}]", resolvers) for i, (a, v) in
-                     enumerate(zip(args, value, strict=True))]
+            items = [
+                _convert(a, v, f"{key}[{i}]", resolvers)
+                for i, (a, v) in enumerate(zip(args, value, strict=True))
+            ]
         else:
             et = args[0] if args else Any
             items = [_convert(et, v, f"{key}[{i}]", resolvers) for i, v in enumerate(value)]
@@ -141,9 +144,7 @@ def _convert_scalar(tp: Any, value: Any, key: str) -> Any:
     raise ConfigError(f"{key}: expected {name}, got {type(value).__name__} {value!r}")
 
 
-def _convert_dataclass(
-    cls: type, value: Any, key: str, resolvers: Mapping[type, Resolver]
-) -> Any:
+def _convert_dataclass(cls: type, value: Any, key: str, resolvers: Mapping[type, Resolver]) -> Any:
     if not isinstance(value, Mapping):
         raise ConfigError(f"{key or 'config'}: expected a table, got {type(value).__name__}")
     hints = typing.get_type_hints(cls)
@@ -188,7 +189,7 @@ def parse_overrides(items: list[str]) -> list[tuple[list[str], Any]]:
 
 
 def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
-    """Return a copy of ``data`` with ``--set`` style overrides applied (tables created as needed)."""
+    """A copy of ``data`` with ``--set`` style overrides applied (tables created as needed)."""
     import copy
 
     out = copy.deepcopy(data)
@@ -197,7 +198,9 @@ def apply_overrides(data: dict[str, Any], overrides: list[str]) -> dict[str, Any
         for i, k in enumerate(keys[:-1]):
             child = node.setdefault(k, {})
             if not isinstance(child, dict):
-                raise ConfigError(f"override {'.'.join(keys)}: {'.'.join(keys[: i + 1])} is not a table")
+                raise ConfigError(
+                    f"override {'.'.join(keys)}: {'.'.join(keys[: i + 1])} is not a table"
+                )
             node = child
         node[keys[-1]] = value
     return out

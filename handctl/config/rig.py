@@ -22,14 +22,17 @@ from handctl.errors import ConfigError
 class SimConfig:
     """The simulated world behind the ``sim_*`` devices."""
 
-    subject: str = doc_field("sim-subject", "simulated subject's name; body and hand derive from it")
+    subject: str = doc_field(
+        "sim-subject", "simulated subject's name; body and hand derive from it"
+    )
     scenario: str = doc_field(
         "protocol", "motion script: npose, free, occlusion, apriltag or protocol"
     )
     seed: int = doc_field(0, "seed of the motion and the sensor noise (same name+seed, same take)")
     icvl_dir: str = doc_field(
-        "auto", "ICVL label folder driving the fingers; auto: ../shared/data/icvl beside the "
-        "checkout if present; empty: synthetic finger motion"
+        "auto",
+        "ICVL label folder driving the fingers; auto: ../shared/data/icvl beside the "
+        "checkout if present; empty: synthetic finger motion",
     )
 
 
@@ -88,7 +91,9 @@ def rig_from_mapping(data: dict[str, Any], *, source: str = "rig") -> RigConfig:
     rig = from_mapping(RigConfig, rest)
     rig.devices = {
         name: from_mapping(
-            DeviceConfig, table, prefix=f"devices.{name}",
+            DeviceConfig,
+            table,
+            prefix=f"devices.{name}",
             resolvers={DeviceConfig: config_class_for},
         )
         for name, table in devices.items()
@@ -102,7 +107,7 @@ def load_rig(path: str | Path | None = None, overrides: list[str] | None = None)
     Raises
     ------
     ConfigError
-        For a missing file, invalid TOML, an unknown key (named with its dotted path) or a bad value.
+        For a missing file, invalid TOML, an unknown key (named by its dotted path), a bad value.
     """
     data = rig_to_mapping(sim_rig()) if path is None else load_toml(path)
     data = apply_overrides(data, overrides or [])
@@ -138,4 +143,3 @@ def sim_rig() -> RigConfig:
         "depth camera at 30 Hz, plus ground truth.",
         devices=default_sim_devices(),
     )
-

@@ -97,7 +97,7 @@ class Device(abc.ABC):
         self._connected = True
 
     def read(self) -> Sequence[Reading] | None:
-        """Block until the next readings arrive; ``None`` when the stream has ended (sim, replay)."""
+        """Block until the next readings arrive; ``None`` when the stream ended (sim, replay)."""
         if not self._connected:
             raise DeviceError(f"{self.name}: read() before connect()")
         return self._read()

@@ -51,7 +51,8 @@ class SimImuConfig(SimDeviceConfig):
 
     kind: str = doc_field("sim_imu", "device kind (a key of the device registry)")
     segment: Literal["head", "upper_arm", "forearm", "board"] = doc_field(
-        "head", "what the IMU is attached to; the board IMU streams only when the board is in the take"
+        "head",
+        "what the IMU is attached to; the board IMU streams only when the board is in the take",
     )
     topic: str = doc_field("/imu/head", "topic of sensor_msgs/Imu readings")
     frame_id: str = doc_field("imu_head", "frame id in the message headers")
@@ -167,7 +168,7 @@ class SimDevice(Device):
 
 @register_device("sim_imu")
 class SimImu(SimDevice):
-    """A simulated BNO055: orientation, gyro and accelerometer at 100 Hz, plus its true orientation."""
+    """A simulated BNO055: orientation, gyro and accelerometer, plus its true orientation."""
 
     config_class = SimImuConfig
 
@@ -221,9 +222,13 @@ class SimDepthCamera(SimDevice):
         from handctl.session.topics import TRUTH_HAND_JOINTS
 
         cfg: SimDepthCameraConfig = self.config  # type: ignore[assignment]
-        return {"depth": cfg.depth_topic, "depth_info": cfg.depth_info_topic,
-                "color": cfg.color_topic, "color_info": cfg.color_info_topic,
-                "truth": TRUTH_HAND_JOINTS}
+        return {
+            "depth": cfg.depth_topic,
+            "depth_info": cfg.depth_info_topic,
+            "color": cfg.color_topic,
+            "color_info": cfg.color_info_topic,
+            "truth": TRUTH_HAND_JOINTS,
+        }
 
     def topics(self) -> dict[str, type]:
         from handctl.session.samples import (
@@ -233,8 +238,13 @@ class SimDepthCamera(SimDevice):
             HandJointsSample,
         )
 
-        types = {"depth": DepthImage, "depth_info": CameraInfoSample, "color": ColorImage,
-                 "color_info": CameraInfoSample, "truth": HandJointsSample}
+        types = {
+            "depth": DepthImage,
+            "depth_info": CameraInfoSample,
+            "color": ColorImage,
+            "color_info": CameraInfoSample,
+            "truth": HandJointsSample,
+        }
         return {topic: types[role] for role, topic in self._roles().items()}
 
     def _make_stream(self, world: SimWorld) -> SampleStream:

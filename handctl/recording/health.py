@@ -8,15 +8,18 @@ import threading
 
 @dataclasses.dataclass
 class Fault:
-    """One device failure: when it happened (s after the start), what it said, how long it lasted."""
+    """One device failure: when (s after the start), what it said, how long it lasted."""
 
     at_s: float
     message: str
     gap_s: float | None = None
 
     def to_dict(self) -> dict[str, object]:
-        return {"at_s": round(self.at_s, 3), "message": self.message,
-                "gap_s": None if self.gap_s is None else round(self.gap_s, 3)}
+        return {
+            "at_s": round(self.at_s, 3),
+            "message": self.message,
+            "gap_s": None if self.gap_s is None else round(self.gap_s, 3),
+        }
 
 
 @dataclasses.dataclass

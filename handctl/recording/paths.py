@@ -13,8 +13,9 @@ def safe_name(text: str) -> str:
     return cleaned or "unnamed"
 
 
-def default_session_path(root: Path, subject: str, scenario: str, now: dt.datetime | None = None
-                         ) -> Path:
+def default_session_path(
+    root: Path, subject: str, scenario: str, now: dt.datetime | None = None
+) -> Path:
     """The default output path of a take; a numeric suffix avoids overwriting an existing one."""
     stamp = (now or dt.datetime.now()).strftime("%Y%m%d-%H%M%S")
     folder = root / safe_name(subject)

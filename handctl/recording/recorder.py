@@ -99,7 +99,7 @@ class Recorder:
 
     # -- the take ------------------------------------------------------------------------------
     def run(self) -> RecordingReport:
-        """Record until every device has ended, the duration is reached or :meth:`stop` is called."""
+        """Record until all devices ended, the duration is reached or :meth:`stop` is called."""
         from handctl.session.writer import SessionWriter
 
         devices_cfg = self.rig.enabled_devices()
@@ -108,7 +108,9 @@ class Recorder:
         duration_s = self.rig.recorder.duration_s
         clock = RecordingClock()
         context = DeviceContext(
-            clock=clock, realtime=self.realtime, duration_s=duration_s,
+            clock=clock,
+            realtime=self.realtime,
+            duration_s=duration_s,
             settings={"sim": self.rig.sim},
         )
         devices = {name: create_device(name, cfg, context) for name, cfg in devices_cfg.items()}
@@ -145,8 +147,10 @@ class Recorder:
 
             for name, device in devices.items():
                 t = threading.Thread(
-                    target=self._device_loop, name=f"device-{name}",
-                    args=(device, health[name], batches, clock), daemon=True,
+                    target=self._device_loop,
+                    name=f"device-{name}",
+                    args=(device, health[name], batches, clock),
+                    daemon=True,
                 )
                 threads.append(t)
                 t.start()
@@ -207,8 +211,12 @@ class Recorder:
         if self._crash is not None:
             raise self._crash
         return RecordingReport(
-            path=self.out, duration_s=recorded_s, wall_s=time.monotonic() - t_wall0,
-            messages=counts, devices=devices_report, interrupted=self._interrupted,
+            path=self.out,
+            duration_s=recorded_s,
+            wall_s=time.monotonic() - t_wall0,
+            messages=counts,
+            devices=devices_report,
+            interrupted=self._interrupted,
         )
 
     def _session_record(self, clock: RecordingClock) -> dict[str, Any]:
@@ -256,7 +264,9 @@ class Recorder:
                             fault = self._fault(health, clock, f"connect failed: {exc}")
                         elif attempt == 0:
                             self._log(f"{health.name}: reconnect failed: {exc} (retrying)")
-                        self._stop.wait(RECONNECT_BACKOFF_S[min(attempt, len(RECONNECT_BACKOFF_S) - 1)])
+                        self._stop.wait(
+                            RECONNECT_BACKOFF_S[min(attempt, len(RECONNECT_BACKOFF_S) - 1)]
+                        )
                         attempt += 1
                         continue
                     if fault is not None:
@@ -290,7 +300,9 @@ class Recorder:
             device.disconnect()
 
     def _put(
-        self, batches: queue.Queue[Sequence[Reading]], batch: Sequence[Reading],
+        self,
+        batches: queue.Queue[Sequence[Reading]],
+        batch: Sequence[Reading],
         health: DeviceHealth,
     ) -> None:
         if self.realtime:

@@ -14,8 +14,9 @@ from handctl.errors import HandctlError, ShapeError
 from handctl.session.topics import DEPTH_IMAGE
 
 
-def depth_to_bgr(depth_mm: np.ndarray, *, near_mm: float | None = None,
-                 far_mm: float | None = None) -> np.ndarray:
+def depth_to_bgr(
+    depth_mm: np.ndarray, *, near_mm: float | None = None, far_mm: float | None = None
+) -> np.ndarray:
     """Colour-map a depth image: near is warm, far is cool, no data is black.
 
     Parameters
@@ -58,8 +59,12 @@ def write_png(path: str | os.PathLike[str], image_bgr: np.ndarray) -> Path:
     return out
 
 
-def depth_snapshots(session: str | os.PathLike[str], out_dir: str | os.PathLike[str],
-                    count: int = 8, topic: str = DEPTH_IMAGE) -> list[Path]:
+def depth_snapshots(
+    session: str | os.PathLike[str],
+    out_dir: str | os.PathLike[str],
+    count: int = 8,
+    topic: str = DEPTH_IMAGE,
+) -> list[Path]:
     """Write ``count`` depth frames spread evenly over a take, and a contact sheet of them.
 
     Parameters
@@ -98,15 +103,24 @@ def depth_snapshots(session: str | os.PathLike[str], out_dir: str | os.PathLike[
     for t, depth in frames:
         image = depth_to_bgr(depth)
         written.append(write_png(out / f"depth_{t:07.2f}s.png", image))
-        tile = cv2.resize(image, (image.shape[1] // 2, image.shape[0] // 2),
-                          interpolation=cv2.INTER_NEAREST)
-        cv2.putText(tile, f"{t:.1f} s", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6,
-                    (255, 255, 255), 1, cv2.LINE_AA)
+        tile = cv2.resize(
+            image, (image.shape[1] // 2, image.shape[0] // 2), interpolation=cv2.INTER_NEAREST
+        )
+        cv2.putText(
+            tile,
+            f"{t:.1f} s",
+            (8, 22),
+            cv2.FONT_HERSHEY_SIMPLEX,
+            0.6,
+            (255, 255, 255),
+            1,
+            cv2.LINE_AA,
+        )
         tiles.append(tile)
     cols = min(4, len(tiles))
     rows = -(-len(tiles) // cols)
     blank = np.zeros_like(tiles[0])
-    grid = [tiles[r * cols:(r + 1) * cols] for r in range(rows)]
+    grid = [tiles[r * cols : (r + 1) * cols] for r in range(rows)]
     sheet = np.vstack([np.hstack(row + [blank] * (cols - len(row))) for row in grid])
     written.append(write_png(out / "depth_sheet.png", sheet))
     return written

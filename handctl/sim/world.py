@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import itertools
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -68,8 +69,9 @@ class Tick:
 class SampleStream:
     """Blocks of ticks from a generator function until the take's duration is reached."""
 
-    def __init__(self, times_ns: np.ndarray, block: int,
-                 make: Callable[[np.ndarray], list[Tick]]) -> None:
+    def __init__(
+        self, times_ns: np.ndarray, block: int, make: Callable[[np.ndarray], list[Tick]]
+    ) -> None:
         self._times = times_ns
         self._block = max(1, int(block))
         self._make = make
@@ -79,7 +81,7 @@ class SampleStream:
         """The next block of ticks in time order, ``None`` once the stream has ended."""
         if self._next >= len(self._times):
             return None
-        t = self._times[self._next:self._next + self._block]
+        t = self._times[self._next : self._next + self._block]
         self._next += len(t)
         return self._make(t)
 
@@ -144,8 +146,9 @@ class SimWorld:
         self.duration_s = float(duration_s)
         self.subject = Subject.from_name(sim.subject)
         self.icvl_dir = resolve_icvl_dir(sim.icvl_dir)
-        self.motion = make_motion(sim.scenario, self.subject, self.duration_s, sim.seed,
-                                  icvl_dir=self.icvl_dir)
+        self.motion = make_motion(
+            sim.scenario, self.subject, self.duration_s, sim.seed, icvl_dir=self.icvl_dir
+        )
         self.intrinsics: CameraIntrinsics = realsense_d435_depth()
         self.has_board = self.motion.board is not None
         self.board = None
@@ -157,8 +160,9 @@ class SimWorld:
     # -- randomness ---------------------------------------------------------------------------
     def rng(self, stream: str) -> np.random.Generator:
         """An independent generator for ``stream``, fixed by the subject, the seed and the name."""
-        return np.random.default_rng([self.config.seed, self.subject.seed % 2**63,
-                                      _stable_int(stream)])
+        return np.random.default_rng(
+            [self.config.seed, self.subject.seed % 2**63, _stable_int(stream)]
+        )
 
     def device_clock(self, stream: str) -> DeviceClock:
         """The own clock of the device behind ``stream`` (booted a while before the take)."""
@@ -190,18 +194,30 @@ class SimWorld:
                 "method": "tape measure, as a helper would take them (Fig. 14 baseline)",
             },
             "sim": {
-                "subject": self.config.subject, "scenario": self.config.scenario,
-                "seed": self.config.seed, "duration_s": self.duration_s,
+                "subject": self.config.subject,
+                "scenario": self.config.scenario,
+                "seed": self.config.seed,
+                "duration_s": self.duration_s,
                 "fingers": "icvl" if self.icvl_dir else "synthetic",
                 "icvl_dir": str(self.icvl_dir or ""),
                 "handctl_version": __version__,
             },
             "hand_model": {"joint_names": list(JOINT_NAMES), "angle_names": list(ANGLE_NAMES)},
-            "glove": {"channel_names": list(CHANNEL_NAMES), "grid_shape": list(GRID_SHAPE),
-                      "grid_index": np.asarray(channel_grid_index()).tolist()},
-            "camera": {"model": "Intel RealSense D435 depth, simulated", "width": intr.width,
-                       "height": intr.height, "fx": intr.fx, "fy": intr.fy, "cx": intr.cx,
-                       "cy": intr.cy, "depth_unit_m": 0.001},
+            "glove": {
+                "channel_names": list(CHANNEL_NAMES),
+                "grid_shape": list(GRID_SHAPE),
+                "grid_index": np.asarray(channel_grid_index()).tolist(),
+            },
+            "camera": {
+                "model": "Intel RealSense D435 depth, simulated",
+                "width": intr.width,
+                "height": intr.height,
+                "fx": intr.fx,
+                "fy": intr.fy,
+                "cx": intr.cx,
+                "cy": intr.cy,
+                "depth_unit_m": 0.001,
+            },
         }
 
     # -- IMUs ---------------------------------------------------------------------------------
@@ -210,8 +226,9 @@ class SimWorld:
         s = self.subject
         if segment == "board":
             return state.board.R_G_Sp, state.board.p_G_Sp
-        pts = skeleton_points_G(state.R_G_Bh, state.R_G_Bt, state.R_G_Bu, state.R_G_Bf,
-                                s.segments, state.p_G_A)
+        pts = skeleton_points_G(
+            state.R_G_Bh, state.R_G_Bt, state.R_G_Bu, state.R_G_Bf, s.segments, state.p_G_A
+        )
         if segment == "head":
             return state.R_G_Bh @ s.R_Bh_Sh, pts["A"]
         if segment == "upper_arm":
@@ -237,11 +254,15 @@ class SimWorld:
             q_true = quaternion_from_matrix(R_G_S)
             stamps = clock.stamp(t_ns)
             return [
-                Tick(int(t), {
-                    "imu": ImuSample(int(st), frame_id, track.q_G_S[i], track.gyro_S[i],
-                                     track.accel_S[i]),
-                    "truth": QuaternionSample(int(t), frame_id, q_true[i]),
-                })
+                Tick(
+                    int(t),
+                    {
+                        "imu": ImuSample(
+                            int(st), frame_id, track.q_G_S[i], track.gyro_S[i], track.accel_S[i]
+                        ),
+                        "truth": QuaternionSample(int(t), frame_id, q_true[i]),
+                    },
+                )
                 for i, (t, st) in enumerate(zip(t_ns, stamps, strict=True))
             ]
 
@@ -262,12 +283,16 @@ class SimWorld:
             readings = stream.step_block(angles, t_ns)
             stamps = clock.stamp(t_ns)
             return [
-                Tick(int(t), {
-                    "glove": GloveSample(int(st), frame_id, int(k), readings[i]),
-                    "truth": HandAnglesSample(int(t), "hand", angles[i]),
-                })
+                Tick(
+                    int(t),
+                    {
+                        "glove": GloveSample(int(st), frame_id, int(k), readings[i]),
+                        "truth": HandAnglesSample(int(t), "hand", angles[i]),
+                    },
+                )
                 for i, (t, st, k) in enumerate(
-                    zip(t_ns, stamps, np.searchsorted(times, t_ns), strict=True))
+                    zip(t_ns, stamps, np.searchsorted(times, t_ns), strict=True)
+                )
             ]
 
         return SampleStream(times, round(BLOCK_S * rate_hz), make)
@@ -319,8 +344,9 @@ class SimWorld:
         """
         caps_a, caps_b, radii, labels = self._hand_capsules(joints_Sc)
         s = self.subject
-        pts = skeleton_points_G(state.R_G_Bh, state.R_G_Bt, state.R_G_Bu, state.R_G_Bf,
-                                s.segments, state.p_G_A)
+        pts = skeleton_points_G(
+            state.R_G_Bh, state.R_G_Bt, state.R_G_Bu, state.R_G_Bf, s.segments, state.p_G_A
+        )
         arm_G = np.stack([pts["E"][0], pts["F"][0], pts["G"][0]])
         arm = state.to_camera(arm_G[None])[0]
         caps_a = np.vstack([caps_a, arm[:2]])
@@ -332,12 +358,24 @@ class SimWorld:
         boxes = []
         # The user's own chest and belly, hanging below the shoulder line in the trunk frame.
         torso_G = pts["D"][0] + state.R_G_Bt[0] @ np.array([0.0, 0.26, 0.0])
-        boxes.append(Box(R_Sc_G @ (torso_G - state.p_G_A[0]), R_Sc_G @ state.R_G_Bt[0],
-                         _TORSO_HALF_EXTENTS_M, int(Surface.BACKGROUND)))
+        boxes.append(
+            Box(
+                R_Sc_G @ (torso_G - state.p_G_A[0]),
+                R_Sc_G @ state.R_G_Bt[0],
+                _TORSO_HALF_EXTENTS_M,
+                int(Surface.BACKGROUND),
+            )
+        )
         occ = state.occluder
         if bool(occ.active[0]):
-            boxes.append(Box(R_Sc_G @ (occ.centre_G[0] - state.p_G_A[0]), R_Sc_G @ occ.R_G_O[0],
-                             occ.half_extents, int(Surface.OCCLUDER)))
+            boxes.append(
+                Box(
+                    R_Sc_G @ (occ.centre_G[0] - state.p_G_A[0]),
+                    R_Sc_G @ occ.R_G_O[0],
+                    occ.half_extents,
+                    int(Surface.OCCLUDER),
+                )
+            )
         if self.board is not None and bool(state.board.active[0]):
             R_Sc_Sp = R_Sc_G @ state.board.R_G_Sp[0]
             t_Sc_Sp = R_Sc_G @ (state.board.p_G_Sp[0] - state.p_G_A[0])
@@ -348,14 +386,22 @@ class SimWorld:
         floor_z = 0.0  # G's origin lies on the floor (handctl.sim.scenarios.neck_position_G)
         facing = state.R_G_Bt[0][:, 2] * np.array([1.0, 1.0, 0.0])
         facing /= np.linalg.norm(facing)
-        planes_G = [(np.array([0.0, 0.0, 1.0]), floor_z),
-                    (-facing, float(-facing @ (self.motion.p_G_C + 2.5 * facing)))]
+        planes_G = [
+            (np.array([0.0, 0.0, 1.0]), floor_z),
+            (-facing, float(-facing @ (self.motion.p_G_C + 2.5 * facing))),
+        ]
         planes = []
         for n_G, d_G in planes_G:
             n_Sc = R_Sc_G @ n_G
             planes.append([*n_Sc, d_G - float(n_G @ state.p_G_A[0])])
-        return Scene(capsules_a=caps_a, capsules_b=caps_b, capsule_radii=radii,
-                     capsule_labels=labels, boxes=boxes, planes=np.array(planes))
+        return Scene(
+            capsules_a=caps_a,
+            capsules_b=caps_b,
+            capsule_radii=radii,
+            capsule_labels=labels,
+            boxes=boxes,
+            planes=np.array(planes),
+        )
 
     def _hand_capsules(self, joints: np.ndarray) -> tuple[np.ndarray, ...]:
         hl = self.subject.hand_length_m
@@ -370,17 +416,27 @@ class SimWorld:
         wr, wu = joints[JOINT_INDEX["wrist_radial"]], joints[JOINT_INDEX["wrist_ulnar"]]
         centre = 0.5 * (wr + wu)
         bases = [joints[JOINT_INDEX[f"{f}_base"]] for f in FINGERS[1:]]
-        palm = [(wr, wu), (wr, bases[0]), (wu, bases[-1]), (centre, bases[1]),
-                (centre, bases[2]), (joints[JOINT_INDEX["palm"]], bases[0])]
-        palm += list(zip(bases[:-1], bases[1:], strict=True))
+        palm = [
+            (wr, wu),
+            (wr, bases[0]),
+            (wu, bases[-1]),
+            (centre, bases[1]),
+            (centre, bases[2]),
+            (joints[JOINT_INDEX["palm"]], bases[0]),
+        ]
+        palm += list(itertools.pairwise(bases))
         palm.append((wr, joints[JOINT_INDEX["thumb_base"]]))
         for p, q in palm:
             a.append(p)
             b.append(q)
             r.append(_PALM_RADIUS * hl * 0.5 * 1.0 + 0.004)
         n = len(r)
-        return (np.array(a), np.array(b), np.array(r),
-                np.full(n, int(Surface.HAND), dtype=np.int64))
+        return (
+            np.array(a),
+            np.array(b),
+            np.array(r),
+            np.full(n, int(Surface.HAND), dtype=np.int64),
+        )
 
     def color_image(self, state: MotionState, rng: np.random.Generator) -> np.ndarray:
         """The aligned colour image at one instant (the AprilTag board, when held up)."""
@@ -417,8 +473,12 @@ class SimWorld:
 
 
 def joint_visibility(
-    joints_Sc: np.ndarray, depth_mm: np.ndarray, labels: np.ndarray, intr: CameraIntrinsics,
-    *, tolerance_m: float = 0.025,
+    joints_Sc: np.ndarray,
+    depth_mm: np.ndarray,
+    labels: np.ndarray,
+    intr: CameraIntrinsics,
+    *,
+    tolerance_m: float = 0.025,
 ) -> tuple[np.ndarray, ViewState]:
     """Which joints the camera sees, and how much of the hand is in view (simulation truth).
 

@@ -14,7 +14,9 @@ from handctl.cli.main import main
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-m", "handctl.cli.main", *args], capture_output=True, text=True,
+        [sys.executable, "-m", "handctl.cli.main", *args],
+        capture_output=True,
+        text=True,
         timeout=120,
     )
 
@@ -39,15 +41,22 @@ def test_help_starts_fast_without_heavy_imports() -> None:
 
 @pytest.mark.parametrize(
     ("args", "issue"),
-    [(["calibrate", "all", "a.mcap", "--subject", "x"], 4), (["train", "depth"], 3),
-     (["train", "glove"], 5), (["eval", "a.mcap"], 6)],
+    [
+        (["calibrate", "all", "a.mcap", "--subject", "x"], 4),
+        (["train", "depth"], 3),
+        (["train", "glove"], 5),
+        (["eval", "a.mcap"], 6),
+    ],
 )
-def test_pending_commands_say_so(args: list[str], issue: int, capsys: pytest.CaptureFixture[str]
-                                 ) -> None:
+def test_pending_commands_say_so(
+    args: list[str], issue: int, capsys: pytest.CaptureFixture[str]
+) -> None:
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [f"error: handctl {' '.join(args[:1 + (args[0] == 'train')])} "
-                   f"is not available yet (issue #{issue})"]
+    assert err == [
+        f"error: handctl {' '.join(args[: 1 + (args[0] == 'train')])} "
+        f"is not available yet (issue #{issue})"
+    ]
 
 
 def test_unknown_rig_key_is_named(tmp_path: Path) -> None:

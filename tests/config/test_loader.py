@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import dataclasses
-import tomllib
 from typing import Literal
 
 import pytest
+import tomllib
 
 from handctl.config import apply_overrides, doc_field, dump_toml, from_mapping
 from handctl.errors import ConfigError
@@ -36,7 +36,9 @@ def test_defaults_are_not_shared_between_instances() -> None:
 
 
 def test_unknown_key_is_named_with_its_path_and_a_suggestion() -> None:
-    with pytest.raises(ConfigError, match=r"inner\.rat_hz: unknown key \(did you mean inner\.rate_hz\?\)"):
+    with pytest.raises(
+        ConfigError, match=r"inner\.rat_hz: unknown key \(did you mean inner\.rate_hz\?\)"
+    ):
         from_mapping(Outer, {"inner": {"rat_hz": 5}})
 
 
@@ -63,10 +65,12 @@ def test_int_is_accepted_for_float_and_optional() -> None:
 
 
 def test_overrides_parse_toml_literals_and_bare_strings() -> None:
-    data = apply_overrides({"inner": {"rate_hz": 1.0}}, ["inner.rate_hz=90", "name=bob", "maybe=0.5"])
+    data = apply_overrides(
+        {"inner": {"rate_hz": 1.0}}, ["inner.rate_hz=90", "name=bob", "maybe=0.5"]
+    )
     cfg = from_mapping(Outer, data)
     assert (cfg.inner.rate_hz, cfg.name, cfg.maybe) == (90.0, "bob", 0.5)
-    with pytest.raises(ConfigError, match="key.path=value"):
+    with pytest.raises(ConfigError, match=r"key\.path=value"):
         apply_overrides({}, ["novalue"])
     with pytest.raises(ConfigError, match="is not a table"):
         apply_overrides({"name": "x"}, ["name.sub=1"])

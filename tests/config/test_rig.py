@@ -27,11 +27,17 @@ def test_device_tables_get_their_kind_specific_class() -> None:
     assert isinstance(rig.devices["glove"], SimGloveConfig)
     assert rig.devices["glove"].rate_hz == 60.0
     assert {d.topic for d in rig.devices.values() if isinstance(d, SimImuConfig)} == {
-        "/imu/head", "/imu/upper_arm", "/imu/forearm", "/imu/board"}
+        "/imu/head",
+        "/imu/upper_arm",
+        "/imu/forearm",
+        "/imu/board",
+    }
 
 
 def test_overrides_reach_device_tables() -> None:
-    rig = load_rig(None, ["devices.glove.rate_hz=90", "sim.subject=bob", "devices.imu_board.enabled=false"])
+    rig = load_rig(
+        None, ["devices.glove.rate_hz=90", "sim.subject=bob", "devices.imu_board.enabled=false"]
+    )
     assert rig.devices["glove"].rate_hz == 90.0
     assert rig.sim.subject == "bob"
     assert "imu_board" not in rig.enabled_devices()
@@ -40,7 +46,10 @@ def test_overrides_reach_device_tables() -> None:
 @pytest.mark.parametrize(
     ("override", "message"),
     [
-        ("devices.glove.rat_hz=3", r"devices\.glove\.rat_hz: unknown key \(did you mean devices\.glove\.rate_hz\?\)"),
+        (
+            "devices.glove.rat_hz=3",
+            r"devices\.glove\.rat_hz: unknown key \(did you mean devices\.glove\.rate_hz\?\)",
+        ),
         ("devices.imu_head.segment=leg", r"devices\.imu_head\.segment: 'leg' is not one of"),
         ("devices.glove.rate_hz=0", r"rate_hz must be in \(0, 10000\]"),
         ("sim.seed=one", r"sim\.seed: expected int"),

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+
 from takes import PROTOCOL_S, record
 
 
@@ -12,5 +13,14 @@ from takes import PROTOCOL_S, record
 def protocol_take(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A protocol take: N-pose, free motion, occlusion, out of view, back in view."""
     path = tmp_path_factory.mktemp("takes") / "protocol.mcap"
-    return record(path, "--scenario", "protocol", "--subject", "ci-subject", "--seed", "3",
-                  "--duration", str(PROTOCOL_S))
+    return record(
+        path,
+        "--scenario",
+        "protocol",
+        "--subject",
+        "ci-subject",
+        "--seed",
+        "3",
+        "--duration",
+        str(PROTOCOL_S),
+    )

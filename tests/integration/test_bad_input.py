@@ -8,8 +8,12 @@ from pathlib import Path
 
 
 def run(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run([sys.executable, "-m", "handctl.cli.main", *args],
-                          capture_output=True, text=True, timeout=120)
+    return subprocess.run(
+        [sys.executable, "-m", "handctl.cli.main", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
 
 
 def one_line_error(proc: subprocess.CompletedProcess[str]) -> str:
@@ -23,8 +27,9 @@ def one_line_error(proc: subprocess.CompletedProcess[str]) -> str:
 def test_unwritable_output_path(tmp_path: Path) -> None:
     blocker = tmp_path / "a-file"
     blocker.write_text("x")
-    line = one_line_error(run("record", "--quiet", "--duration", "1",
-                              "--out", str(blocker / "take.mcap")))
+    line = one_line_error(
+        run("record", "--quiet", "--duration", "1", "--out", str(blocker / "take.mcap"))
+    )
     assert str(blocker) in line
 
 
@@ -37,8 +42,9 @@ def test_existing_output_is_not_overwritten_without_force(tmp_path: Path) -> Non
 
 
 def test_unknown_scenario_is_named(tmp_path: Path) -> None:
-    line = one_line_error(run("record", "--quiet", "--scenario", "juggling",
-                              "--out", str(tmp_path / "t.mcap")))
+    line = one_line_error(
+        run("record", "--quiet", "--scenario", "juggling", "--out", str(tmp_path / "t.mcap"))
+    )
     assert "juggling" in line and "protocol" in line
 
 

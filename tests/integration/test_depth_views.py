@@ -65,7 +65,7 @@ def test_occluder_hides_the_hand(phases: dict) -> None:
     hidden = 0
     for img, joints in phases["occlusion"]:
         d, z = depth_at_joints(img, joints)
-        in_front = (d < z - 0.05)
+        in_front = d < z - 0.05
         hidden += int(in_front.sum() >= 12)
     assert hidden >= 0.2 * len(phases["occlusion"])
     # Outside the occlusion phase nothing comes between camera and hand that way.

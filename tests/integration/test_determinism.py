@@ -37,10 +37,32 @@ def test_same_name_and_seed_give_the_same_take(tmp_path: Path) -> None:
     b = content(record(tmp_path / "b.mcap", *args))
     assert a[0] == b[0]
     assert a[1] == b[1]
-    c = content(record(tmp_path / "c.mcap", "--scenario", "occlusion", "--subject", "twin",
-                       "--seed", "8", "--duration", "3"))
+    c = content(
+        record(
+            tmp_path / "c.mcap",
+            "--scenario",
+            "occlusion",
+            "--subject",
+            "twin",
+            "--seed",
+            "8",
+            "--duration",
+            "3",
+        )
+    )
     changed = [t for t in a[0] if a[0][t] != c[0].get(t)]
     assert "/imu/head" in changed and "/camera/depth/image_raw" in changed
-    d = content(record(tmp_path / "d.mcap", "--scenario", "occlusion", "--subject", "other",
-                       "--seed", "7", "--duration", "3"))
+    d = content(
+        record(
+            tmp_path / "d.mcap",
+            "--scenario",
+            "occlusion",
+            "--subject",
+            "other",
+            "--seed",
+            "7",
+            "--duration",
+            "3",
+        )
+    )
     assert d[1][("truth", "segments_m")] != a[1][("truth", "segments_m")]

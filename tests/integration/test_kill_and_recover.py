@@ -1,4 +1,4 @@
-"""A recorder killed with SIGKILL mid-take loses at most about a second; recover restores the rest."""
+"""A recorder killed with SIGKILL mid-take loses at most ~1 s; recover restores the rest."""
 
 from __future__ import annotations
 
@@ -9,18 +9,35 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 from handctl.cli.main import main
 from handctl.session.reader import SessionReader
 
 
-def test_sigkill_loses_at_most_about_a_second(tmp_path: Path,
-                                              capsys: "pytest.CaptureFixture[str]") -> None:  # noqa: F821
+def test_sigkill_loses_at_most_about_a_second(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
     take = tmp_path / "killed.mcap"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "handctl.cli.main", "record", "--quiet", "--realtime",
-         "--scenario", "free", "--duration", "60", "--set", "sim.icvl_dir=''",
-         "--out", str(take)],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        [
+            sys.executable,
+            "-m",
+            "handctl.cli.main",
+            "record",
+            "--quiet",
+            "--realtime",
+            "--scenario",
+            "free",
+            "--duration",
+            "60",
+            "--set",
+            "sim.icvl_dir=''",
+            "--out",
+            str(take),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
     )
     try:
         # Wait until the take has really started (some data on disk), then record a while.

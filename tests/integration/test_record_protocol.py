@@ -30,8 +30,13 @@ RATES = {
 
 
 def inspect_json(path: Path) -> dict:
-    proc = subprocess.run([sys.executable, "-m", "handctl.cli.main", "inspect", str(path), "--json"],
-                          capture_output=True, text=True, timeout=120, check=True)
+    proc = subprocess.run(
+        [sys.executable, "-m", "handctl.cli.main", "inspect", str(path), "--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=True,
+    )
     return json.loads(proc.stdout)
 
 
@@ -49,8 +54,17 @@ def test_inspect_shows_every_stream_at_its_rate(protocol_take: Path) -> None:
     assert TRUTH_PHASE in topics
     assert "/imu/board" not in topics  # no board in the protocol
     meta = summary["metadata"]
-    for name in ("session", "rig_config", "recording", "truth", "trunk", "manual_measurements",
-                 "hand_model", "glove", "camera"):
+    for name in (
+        "session",
+        "rig_config",
+        "recording",
+        "truth",
+        "trunk",
+        "manual_measurements",
+        "hand_model",
+        "glove",
+        "camera",
+    ):
         assert name in meta, name
     session = json.loads(meta["session"]["scenario"])
     assert session == "protocol"
@@ -72,14 +86,17 @@ def test_an_independent_reader_decodes_the_take(protocol_take: Path) -> None:
         reader = make_reader(fh, decoder_factories=[DecoderFactory()])
         for schema, channel, _message, ros in reader.iter_decoded_messages():
             counts[channel.topic] = counts.get(channel.topic, 0) + 1
-            types[channel.topic] = schema.name.replace("/", "/msg/", 1) if "/msg/" not in schema.name else schema.name
+            types[channel.topic] = (
+                schema.name.replace("/", "/msg/", 1) if "/msg/" not in schema.name else schema.name
+            )
             if channel.topic == "/camera/depth/image_raw" and not seen_depth:
                 assert (ros.width, ros.height, ros.encoding) == (640, 480, "16UC1")
                 assert len(ros.data) == 640 * 480 * 2
                 seen_depth = True
             if channel.topic == "/imu/head" and counts[channel.topic] == 1:
-                q = np.array([ros.orientation.w, ros.orientation.x, ros.orientation.y,
-                              ros.orientation.z])
+                q = np.array(
+                    [ros.orientation.w, ros.orientation.x, ros.orientation.y, ros.orientation.z]
+                )
                 assert abs(np.linalg.norm(q) - 1.0) < 1e-6
     summary = inspect_json(protocol_take)
     assert counts == {t: info["count"] for t, info in summary["topics"].items()}
@@ -98,8 +115,13 @@ def test_phases_follow_the_protocol(protocol_take: Path) -> None:
     order = [n for i, n in enumerate(names) if i == 0 or n != names[i - 1]]
     for later in ("free", "occlusion", "out_of_view", "back_in_view"):
         assert later in order
-    assert order.index("npose") < order.index("free") < order.index("occlusion") \
-        < order.index("out_of_view") < order.index("back_in_view")
+    assert (
+        order.index("npose")
+        < order.index("free")
+        < order.index("occlusion")
+        < order.index("out_of_view")
+        < order.index("back_in_view")
+    )
     # The N-pose is held at least 5 s.
     t_free = next(t for t, n in phases if n != "npose")
     assert (t_free - start) * 1e-9 >= 5.0

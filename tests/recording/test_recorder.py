@@ -78,7 +78,9 @@ def make_rig(**devices: CounterConfig) -> RigConfig:
 
 
 def test_records_every_device_and_metadata(tmp_path: Path) -> None:
-    rig = make_rig(a=CounterConfig(count=40, topic="/imu/a"), b=CounterConfig(count=25, topic="/imu/b"))
+    rig = make_rig(
+        a=CounterConfig(count=40, topic="/imu/a"), b=CounterConfig(count=25, topic="/imu/b")
+    )
     report = Recorder(rig, tmp_path / "t.mcap").run()
     assert report.messages == {"/imu/a": 40, "/imu/b": 25}
     with SessionReader(tmp_path / "t.mcap") as reader:
