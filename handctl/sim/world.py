@@ -120,9 +120,9 @@ def resolve_icvl_dir(setting: str) -> Path | None:
 # Radii of the rendered hand, as fractions of the hand length (about 8.5 mm on a 19 cm hand).
 _FINGER_RADIUS = np.array([0.058, 0.050, 0.044])  # proximal, middle, distal phalanx
 _THUMB_RADIUS = np.array([0.075, 0.060, 0.050])  # metacarpal, proximal, distal
-_PALM_RADIUS = 0.065
-_FOREARM_RADIUS_M = (0.040, 0.030)  # at the elbow, at the wrist
-_TORSO_HALF_EXTENTS_M = np.array([0.17, 0.28, 0.11])
+_PALM_RADIUS = 0.05  # the palm's half thickness (about 9.5 mm on a 19 cm hand)
+_UPPER_ARM_RADIUS_M = 0.045
+_FOREARM_RADIUS_M = 0.03
 
 
 class SimWorld:
@@ -351,21 +351,13 @@ class SimWorld:
         arm = state.to_camera(arm_G[None])[0]
         caps_a = np.vstack([caps_a, arm[:2]])
         caps_b = np.vstack([caps_b, arm[1:]])
-        radii = np.concatenate([radii, [_FOREARM_RADIUS_M[0] * 1.1, np.mean(_FOREARM_RADIUS_M)]])
+        radii = np.concatenate([radii, [_UPPER_ARM_RADIUS_M, _FOREARM_RADIUS_M]])
         labels = np.concatenate([labels, [Surface.BACKGROUND, Surface.BACKGROUND]])
 
         R_Sc_G = state.R_G_Sc[0].T
+        # The user's chest stays below the head-mounted camera's field of view (checked over
+        # the protocol: < 0.1 % of pixels), so it is left out of the scene.
         boxes = []
-        # The user's own chest and belly, hanging below the shoulder line in the trunk frame.
-        torso_G = pts["D"][0] + state.R_G_Bt[0] @ np.array([0.0, 0.26, 0.0])
-        boxes.append(
-            Box(
-                R_Sc_G @ (torso_G - state.p_G_A[0]),
-                R_Sc_G @ state.R_G_Bt[0],
-                _TORSO_HALF_EXTENTS_M,
-                int(Surface.BACKGROUND),
-            )
-        )
         occ = state.occluder
         if bool(occ.active[0]):
             boxes.append(
@@ -429,7 +421,7 @@ class SimWorld:
         for p, q in palm:
             a.append(p)
             b.append(q)
-            r.append(_PALM_RADIUS * hl * 0.5 * 1.0 + 0.004)
+            r.append(_PALM_RADIUS * hl)
         n = len(r)
         return (
             np.array(a),
@@ -448,7 +440,10 @@ class SimWorld:
         t_Sc_Sp = R_Sc_G @ (state.board.p_G_Sp[0] - state.p_G_A[0])
         if not bool(state.board.active[0]):
             t_Sc_Sp = np.array([0.0, 0.0, -1.0])  # behind the camera: an empty view
-        return render_board_view(self.board, R_Sc_Sp, t_Sc_Sp, self.intrinsics, rng)
+        # One cluttered room per take: the background stays put from frame to frame.
+        background = int(self.rng("camera/room").integers(2**31))
+        return render_board_view(self.board, R_Sc_Sp, t_Sc_Sp, self.intrinsics, rng,
+                                 background=background)
 
     # -- truth without a sensor -----------------------------------------------------------------
     def truth_stream(self, rate_hz: float) -> SampleStream:
