@@ -30,7 +30,6 @@ class DeviceHealth:
     kind: str
     readings: int = 0
     dropped: int = 0
-    connected: bool = False
     ended: bool = False
     faults: list[Fault] = dataclasses.field(default_factory=list)
     lock: threading.Lock = dataclasses.field(default_factory=threading.Lock, repr=False)

@@ -51,6 +51,19 @@ class RecordingReport:
         return self.duration_s / self.wall_s if self.wall_s > 0 else float("inf")
 
 
+def check_topics(devices: dict[str, Device]) -> None:
+    """Refuse a rig in which two devices would write the same topic (ConfigError naming both)."""
+    owner: dict[str, str] = {}
+    for name, device in devices.items():
+        for topic in device.topics():
+            if topic in owner:
+                raise ConfigError(
+                    f"devices.{owner[topic]} and devices.{name} both write {topic}; "
+                    "give one of them another topic"
+                )
+            owner[topic] = name
+
+
 class Recorder:
     """Records one take from the devices of a rig into a session file.
 
@@ -114,6 +127,7 @@ class Recorder:
             settings={"sim": self.rig.sim},
         )
         devices = {name: create_device(name, cfg, context) for name, cfg in devices_cfg.items()}
+        check_topics(devices)
         health = {name: DeviceHealth(name, cfg.kind) for name, cfg in devices_cfg.items()}
         batches: queue.Queue[Sequence[Reading]] = queue.Queue(maxsize=self.rig.recorder.queue_size)
 
@@ -274,14 +288,10 @@ class Recorder:
                         self._log(f"{health.name}: back after {fault.gap_s:.1f} s")
                         fault = None
                     attempt = 0
-                    with health.lock:
-                        health.connected = True
                 try:
                     batch = device.read()
                 except DeviceError as exc:
                     fault = self._fault(health, clock, str(exc))
-                    with health.lock:
-                        health.connected = False
                     device.disconnect()
                     continue
                 if batch is None:

@@ -58,3 +58,14 @@ def test_overrides_reach_device_tables() -> None:
 def test_bad_values_name_the_key(override: str, message: str) -> None:
     with pytest.raises(ConfigError, match=message):
         load_rig(SIM_TOML, [override])
+
+
+def test_two_devices_on_one_topic_are_refused(tmp_path: Path) -> None:
+    from handctl.recording.recorder import Recorder
+
+    rig = load_rig(None, ['devices.imu_forearm.topic="/imu/head"', "recorder.duration_s=1"])
+    with pytest.raises(
+        ConfigError, match=r"devices\.imu_head and devices\.imu_forearm both write /imu/head"
+    ):
+        Recorder(rig, tmp_path / "t.mcap").run()
+    assert not (tmp_path / "t.mcap").exists()

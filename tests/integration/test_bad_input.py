@@ -55,3 +55,29 @@ def test_inspect_and_recover_refuse_a_file_that_is_not_mcap(tmp_path: Path) -> N
     assert "not an MCAP file" in one_line_error(run("recover", str(junk)))
     missing = tmp_path / "missing.mcap"
     assert str(missing) in one_line_error(run("inspect", str(missing)))
+
+
+def test_default_output_goes_under_sessions(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "handctl.cli.main",
+            "record",
+            "--quiet",
+            "--scenario",
+            "npose",
+            "--subject",
+            "Ada Lovelace",
+            "--duration",
+            "1",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr
+    takes = list((tmp_path / "sessions" / "Ada-Lovelace").glob("*_npose.mcap"))
+    assert len(takes) == 1
+    assert str(takes[0].relative_to(tmp_path)) in proc.stderr
