@@ -155,7 +155,6 @@ class Recorder:
         restore = self._install_signal_handlers()
         try:
             writer.add_json_metadata("session", self._session_record(clock))
-            writer.add_metadata("rig_config", {"toml": rig_to_toml(self.rig)})
             for name, record in {**records, **self.extra_metadata}.items():
                 writer.add_json_metadata(name, record)
 
@@ -240,6 +239,7 @@ class Recorder:
             "started_at_ns": clock.start_ns,
             "realtime": self.realtime,
             "planned_duration_s": self.rig.recorder.duration_s,
+            "rig_config": rig_to_toml(self.rig),
         }
         if any(cfg.kind.startswith("sim_") for cfg in self.rig.enabled_devices().values()):
             sim = self.rig.sim

@@ -56,7 +56,6 @@ def test_inspect_shows_every_stream_at_its_rate(protocol_take: Path) -> None:
     meta = summary["metadata"]
     for name in (
         "session",
-        "rig_config",
         "recording",
         "truth",
         "trunk",
@@ -66,8 +65,10 @@ def test_inspect_shows_every_stream_at_its_rate(protocol_take: Path) -> None:
         "camera",
     ):
         assert name in meta, name
-    session = json.loads(meta["session"]["scenario"])
-    assert session == "protocol"
+    session = {k: json.loads(v) for k, v in meta["session"].items()}
+    assert session["scenario"] == "protocol" and session["seed"] == 3
+    assert session["subject"] == "ci-subject" and session["handctl_version"]
+    assert "[devices.glove]" in session["rig_config"]
     truth_segments = json.loads(meta["truth"]["segments_m"])
     manual = json.loads(meta["manual_measurements"]["segments_m"])
     assert set(truth_segments) == set(manual) == {"l1", "l2", "l3", "l4", "l5", "l6"}

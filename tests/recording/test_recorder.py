@@ -87,7 +87,8 @@ def test_records_every_device_and_metadata(tmp_path: Path) -> None:
         topics = reader.topics()
         assert topics["/imu/a"].count == 40 and topics["/imu/b"].count == 25
         meta = reader.metadata()
-        assert {"session", "rig_config", "recording"} <= set(meta)
+        assert {"session", "recording"} <= set(meta)
+        assert 'kind = "test_counter"' in reader.json_metadata("session")["rig_config"]
         assert reader.json_metadata("recording")["devices"]["a"]["readings"] == 40
         times = [s.log_time_ns for s in reader.samples()]
         assert times == sorted(times)

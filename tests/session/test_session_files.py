@@ -6,13 +6,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from session_factories import NS, imu_stream, one_of_each, write_small_take
 
 from handctl.errors import ConfigError, SessionFormatError
 from handctl.session import topics
 from handctl.session.reader import SessionReader
 from handctl.session.samples import DepthImage, GloveSample, ImuSample, TextSample
 from handctl.session.writer import SessionWriter
+
+from session_factories import NS, imu_stream, one_of_each, write_small_take
 
 
 def test_every_sample_type_round_trips_through_a_file(tmp_path: Path) -> None:

@@ -6,13 +6,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from session_factories import NS, imu_stream
 
 from handctl.errors import SessionFormatError
 from handctl.session import topics
 from handctl.session.inspect import summarize
 from handctl.session.samples import TextSample
 from handctl.session.writer import SessionWriter
+
+from session_factories import NS, imu_stream
 
 
 def test_summary_reports_rates_gaps_and_metadata(tmp_path: Path) -> None:

@@ -11,11 +11,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from session_factories import NS, one_of_each, write_small_take
 
 from handctl.session import topics
 from handctl.session.samples import TextSample
 from handctl.session.writer import SessionWriter
+
+from session_factories import NS, one_of_each, write_small_take
 
 EXPECTED_TYPES = {
     topics.IMU_HEAD: "sensor_msgs/msg/Imu",

@@ -8,11 +8,12 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from mcap_ros2._dynamic import serialize_dynamic
-from session_factories import one_of_each
 
 from handctl.errors import SessionFormatError
 from handctl.session import messages
 from handctl.session.samples import ColorImage, DepthImage, ImuSample
+
+from session_factories import one_of_each
 
 
 def _ros_encoder(type_name: str):

@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from session_factories import NS, write_small_take
 
 import handctl
 from handctl.errors import SessionFormatError
@@ -22,6 +21,8 @@ from handctl.session.reader import SessionReader
 from handctl.session.recover import RECOVERY_METADATA, recover
 from handctl.session.samples import ImuSample
 from handctl.session.writer import SessionWriter
+
+from session_factories import NS, write_small_take
 
 REPO = Path(handctl.__file__).resolve().parents[1]
 
