@@ -135,7 +135,7 @@ Copy this file to make a rig of your own; each setting is documented on the line
 
 def sim_rig() -> RigConfig:
     """The simulated rig: three BNO055-like IMUs, the 44-channel glove, a D435-like depth camera."""
-    from handctl.devices.sim import default_sim_devices
+    from handctl.sim.devices import default_sim_devices
 
     return RigConfig(
         name="sim",

@@ -14,7 +14,7 @@ from handctl.devices.base import Device, DeviceConfig, DeviceContext
 from handctl.errors import ConfigError
 
 _REGISTRY: dict[str, type[Device]] = {}
-_BUILTIN_MODULES = ("handctl.devices.sim",)
+_BUILTIN_MODULES = ("handctl.sim.devices",)
 _loaded = False
 
 D = TypeVar("D", bound=type[Device])

@@ -46,11 +46,15 @@ from pathlib import Path
 import numpy as np
 
 from handctl.body import (
+    ANGLE_INDEX,
     ANGLE_LIMITS,
+    ANGLES,
     FINGER_CHAINS,
     FINGERS,
     HAND_BONE_RATIOS,
+    JOINT_INDEX,
     N_ANGLES,
+    R_H_T0,
     HandShape,
     forward_kinematics,
     hand_shape_from_anthropometry,
@@ -74,7 +78,6 @@ _PRIOR_M_PER_RAD = 0.002  # a 1 rad deviation from the open hand weighs like a 2
 _ITERATIONS = 20
 _PALM_ROUNDS = 4
 _PALM_FRAMES = 150
-_FD_STEP_RAD = 1e-6
 
 
 class IcvlFormatError(HandctlError):
@@ -186,67 +189,224 @@ def icvl_hand_shape(points: np.ndarray) -> HandShape:
     return shape.with_bone_lengths(lengths)
 
 
+def _slot_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per slot and digit (thumb first): angle index, centre joint, labels moved.
+
+    Returns (5, 5) H_G angle indices (-1 pads the fingers' fifth slot), (5, 5) H_D index of
+    the joint each angle turns about, and (5, 5, 3) whether the angle moves the digit's
+    labelled ``j1``, ``j2``, ``j3``; all indexed [slot, digit].
+    """
+    angle = np.full((5, 5), -1, dtype=np.intp)
+    centre = np.zeros((5, 5), dtype=np.intp)
+    moves = np.zeros((5, 5, 3), dtype=bool)
+    for d, finger in enumerate(FINGERS):
+        chain = [int(j) for j in FINGER_CHAINS[d]]
+        specs = [(k, a) for k, a in enumerate(ANGLES) if a.finger == finger]
+        for slot, (k, spec) in enumerate(specs):
+            pos = chain.index(JOINT_INDEX[spec.joint])
+            angle[slot, d], centre[slot, d] = k, chain[pos]
+            moves[slot, d, pos:] = True  # label l sits at chain position l + 1
+    return angle, centre, moves
+
+
+_SLOT_ANGLE, _SLOT_CENTRE, _SLOT_MOVES = _slot_tables()
+# Flat [slot, digit] index of every angle, to gather a per-digit step back into angle order.
+_ANGLE_SLOT = np.array([int(np.flatnonzero(_SLOT_ANGLE.ravel() == k)[0]) for k in range(N_ANGLES)])
+_FINGER_ABD = np.array([ANGLE_INDEX[f"{f}_mcp_abd"] for f in FINGERS[1:]])
+_FINGER_FLEX = np.array(
+    [[ANGLE_INDEX[f"{f}_{j}_flex"] for j in ("mcp", "pip", "dip")] for f in FINGERS[1:]]
+)
+_THUMB = {
+    k: ANGLE_INDEX[f"thumb_{k}"] for k in ("cmc_flex", "cmc_abd", "rot", "mcp_flex", "ip_flex")
+}
+
+
+def _finger_abduction(shape: HandShape) -> tuple[np.ndarray, np.ndarray]:
+    """Finger plane angle about H's x axis as ``splay + gain * abduction``, per finger.
+
+    Read off :func:`forward_kinematics` at zero and unit abduction: (4,) splay rad, (4,) gain.
+    """
+    probe = np.zeros((2, N_ANGLES))
+    probe[1, _FINGER_ABD] = 1.0
+    joints = forward_kinematics(probe, shape)
+    u = joints[:, FINGER_CHAINS[1:, 1]] - joints[:, FINGER_CHAINS[1:, 0]]
+    plane = np.arctan2(u[..., 2], u[..., 1])
+    return plane[0], plane[1] - plane[0]
+
+
+def _joint_axes(angles: np.ndarray, abduction: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+    """Unit rotation axis in H of every angle at ``angles``.
+
+    ``d joint / d angle = axis x (joint - centre)`` for every joint the angle moves. The axes
+    follow the rotation order of :func:`handctl.body.forward_kinematics` (fingers
+    ``Rx(splay + gain abd) Rz(mcp) Rz(pip) Rz(dip)``, thumb ``R_H_T0 Rx(abd) Rz(flex)
+    Ry(-rot) Rz(mcp) Rz(ip)``); tests check them against its finite differences.
+
+    Parameters
+    ----------
+    angles : (21, n)
+        rad, frames last.
+    abduction : ((4,), (4,))
+        :func:`_finger_abduction` of the hand shape.
+
+    Returns
+    -------
+    (3, 22, n)
+        Axis (x, y, z) per angle and frame; angle row 21 is zero (the padding of
+        :data:`_SLOT_ANGLE`).
+    """
+    splay, gain = abduction
+    axes = np.zeros((3, N_ANGLES + 1, angles.shape[1]))
+    alpha = splay[:, None] + gain[:, None] * angles[_FINGER_ABD]  # (4, n)
+    axes[0, _FINGER_ABD] = gain[:, None]
+    axes[1, _FINGER_FLEX] = -np.sin(alpha)[:, None]
+    axes[2, _FINGER_FLEX] = np.cos(alpha)[:, None]
+    a, f, r = (angles[_THUMB[k]] for k in ("cmc_abd", "cmc_flex", "rot"))
+    ca, sa, cf, sf, cr, sr = np.cos(a), np.sin(a), np.cos(f), np.sin(f), np.cos(r), np.sin(r)
+    # In T0: Rx(a) z, -Rx(a) Rz(f) y and Rx(a) Rz(f) Ry(-r) z.
+    v = (-sr * cf, -sr * sf, cr)
+    axes[:, _THUMB["cmc_abd"]] = R_H_T0[:, :1]
+    axes[:, _THUMB["cmc_flex"]] = R_H_T0 @ np.stack([np.zeros_like(a), -sa, ca])
+    axes[:, _THUMB["rot"]] = R_H_T0 @ np.stack([sf, -cf * ca, -cf * sa])
+    mcp = R_H_T0 @ np.stack([v[0], v[1] * ca - v[2] * sa, v[1] * sa + v[2] * ca])
+    axes[:, _THUMB["mcp_flex"]] = mcp
+    axes[:, _THUMB["ip_flex"]] = mcp
+    return axes
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Cross product over the first axis (x, y, z), the rest broadcast."""
+    return np.stack(
+        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
+    )
+
+
+def _eliminate(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Forward Gaussian elimination of a batch of symmetric positive definite systems.
+
+    Without pivoting (stable for SPD matrices), unrolled over the matrix size and vectorised
+    over the batch, which is stored last: numpy's batched LAPACK calls cost about a
+    microsecond per 5 x 5 system, several times more. With ``A = L D L^T`` (L unit lower) the
+    result is ``U = D L^T`` and ``L^-1 B``.
+
+    Parameters
+    ----------
+    A : (m, m, N)
+    B : (m, r, N)
+
+    Returns
+    -------
+    U : (m, m, N)
+        Upper triangle and diagonal valid.
+    (m, r, N)
+        ``L^-1 B``.
+    """
+    U = A.copy()
+    X = B.copy()
+    for j in range(A.shape[0] - 1):
+        f = U[j + 1 :, j] / U[j, j]
+        U[j + 1 :, j + 1 :] -= f[:, None] * U[j, j + 1 :][None]
+        X[j + 1 :] -= f[:, None] * X[j][None]
+    return U, X
+
+
+def _back_substitute(U: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Solve ``U x = y`` for :func:`_eliminate`'s U (m, m, N) and y (m, N); returns (m, N)."""
+    x = y.copy()
+    m = U.shape[0]
+    for j in range(m - 1, -1, -1):
+        if j < m - 1:
+            x[j] -= np.sum(U[j, j + 1 :] * x[j + 1 :], axis=0)
+        x[j] /= U[j, j]
+    return x
+
+
 def _fit_frames(
     points: np.ndarray, shape: HandShape, palm_H: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Fit pose and angles of every frame; returns (R (T,3,3), t (T,3), angles (T,21))."""
+    """Fit pose and angles of every frame; returns (R (T,3,3), t (T,3), angles (T,21)).
+
+    Damped Gauss-Newton on all frames at once with the analytic Jacobian; arrays keep the
+    frame axis last so that every operation runs over contiguous frames. The residuals are
+    turned into the hand frame by the current rotation and the translation step is taken in
+    that frame: both are rotations of the least-squares problem, which leave the steps
+    unchanged and make the pose columns ``[I, -[q]x]``. A digit's angles move only its own
+    three labels, so the normal equations are solved by eliminating the five per-digit blocks
+    (5 x 5, the fingers' fifth slot padding) and then the 6 x 6 pose system that remains.
+    """
     n = points.shape[0]
-    lo, hi = ANGLE_LIMITS[:, 0], ANGLE_LIMITS[:, 1]
-    target = points  # (T, 16, 3), m
+    lo, hi = ANGLE_LIMITS[:, :1], ANGLE_LIMITS[:, 1:]
+    target = np.ascontiguousarray(points.transpose(2, 1, 0))  # (3, 16, n), m
+    abduction = _finger_abduction(shape)
+    w2 = _PRIOR_M_PER_RAD**2
+    diag5, diag6 = np.arange(5), np.arange(6)
 
-    def model_points(angles: np.ndarray) -> np.ndarray:
-        fk = forward_kinematics(angles, shape)[:, _MODEL_JOINTS, :]
-        return np.concatenate([np.broadcast_to(palm_H, (angles.shape[0], 1, 3)), fk], axis=1)
+    def cost(R_: np.ndarray, t_: np.ndarray, a_: np.ndarray) -> tuple[np.ndarray, ...]:
+        joints = np.ascontiguousarray(forward_kinematics(a_.T, shape).transpose(2, 1, 0))
+        q = np.empty((3, N_ICVL_JOINTS, a_.shape[1]))
+        q[:, 0] = palm_H[:, None]
+        q[:, 1:] = joints[:, _MODEL_JOINTS]
+        d = target - t_[:, None, :]
+        r = q - (R_[0, :, None] * d[0] + R_[1, :, None] * d[1] + R_[2, :, None] * d[2])
+        return q, r, joints, np.sum(r**2, axis=(0, 1)) + w2 * np.sum(a_**2, axis=0)
 
-    angles = np.zeros((n, N_ANGLES))
-    start = kabsch(target, np.broadcast_to(model_points(angles[:1])[0], target.shape))
-    R, t = start.R_a_b, start.t_a_b
+    q, _, _, _ = cost(np.eye(3)[:, :, None], np.zeros((3, 1)), np.zeros((N_ANGLES, 1)))
+    start = kabsch(points, np.broadcast_to(q[:, :, 0].T, points.shape))
+    R, t = start.R_a_b.transpose(1, 2, 0), start.t_a_b.T  # (3, 3, n), (3, n)
+    angles = np.zeros((N_ANGLES, n))
     damping = np.full(n, 1e-3)
-    eye = np.eye(6 + N_ANGLES)
-    prior_w = np.concatenate([np.zeros(6), np.full(N_ANGLES, _PRIOR_M_PER_RAD)])
-
-    def cost(R_: np.ndarray, t_: np.ndarray, a_: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        q = model_points(a_)
-        r = (np.einsum("tij,tkj->tki", R_, q) + t_[:, None, :] - target).reshape(n, -1)
-        return r, q
-
-    r, q = cost(R, t, angles)
+    q, r, joints, c = cost(R, t, angles)
     for _ in range(_ITERATIONS):
-        # Jacobian of the 48 residuals: translation (identity), local rotation (-R [q]x) and
-        # the angles by forward differences of the kinematics.
-        J = np.zeros((n, 3 * N_ICVL_JOINTS, 6 + N_ANGLES))
-        J[:, :, :3] = np.tile(np.eye(3), (N_ICVL_JOINTS, 1))
-        Rq = np.einsum("tij,tkj->tki", R, q)
-        # d(R exp(w) q)/dw at 0 = -R [q]x = -[Rq]x R, as a (3, 3) per joint.
-        skew = np.zeros((n, N_ICVL_JOINTS, 3, 3))
-        skew[..., 0, 1], skew[..., 0, 2] = -Rq[..., 2], Rq[..., 1]
-        skew[..., 1, 0], skew[..., 1, 2] = Rq[..., 2], -Rq[..., 0]
-        skew[..., 2, 0], skew[..., 2, 1] = -Rq[..., 1], Rq[..., 0]
-        J[:, :, 3:6] = (-skew @ R[:, None]).reshape(n, -1, 3)
-        for k in range(N_ANGLES):
-            da = angles.copy()
-            da[:, k] += _FD_STEP_RAD
-            dq = (model_points(da) - q) / _FD_STEP_RAD
-            J[:, :, 6 + k] = np.einsum("tij,tkj->tki", R, dq).reshape(n, -1)
-        g = np.einsum("tri,tr->ti", J, r) + (prior_w**2) * np.concatenate(
-            [np.zeros((n, 6)), angles], axis=1
-        )
-        JtJ = np.einsum("tri,trj->tij", J, J) + np.diag(prior_w**2)
-        step = -np.linalg.solve(JtJ + damping[:, None, None] * eye, g[..., None])[..., 0]
-        t_new = t + step[:, :3]
-        R_new = R @ matrix_from_quaternion(quaternion_from_rotvec(step[:, 3:6]))
-        a_new = np.clip(angles + step[:, 6:], lo, hi)
-        r_new, q_new = cost(R_new, t_new, a_new)
-        old = np.sum(r**2, axis=1) + np.sum((prior_w[6:] * angles) ** 2, axis=1)
-        new = np.sum(r_new**2, axis=1) + np.sum((prior_w[6:] * a_new) ** 2, axis=1)
-        better = new <= old
-        R = np.where(better[:, None, None], R_new, R)
-        t = np.where(better[:, None], t_new, t)
-        angles = np.where(better[:, None], a_new, angles)
-        r = np.where(better[:, None], r_new, r)
-        q = np.where(better[:, None, None], q_new, q)
+        # Angle columns (xyz, slot, digit, label, n): axis x (label - centre) where it moves.
+        axes = _joint_axes(angles, abduction)[:, _SLOT_ANGLE]
+        labels = q[:, 1:].reshape(3, 1, 5, 3, n)
+        V = _cross(axes[:, :, :, None], labels - joints[:, _SLOT_CENTRE][:, :, :, None])
+        V *= _SLOT_MOVES[None, :, :, :, None]
+        a_pad = np.concatenate([angles, np.zeros((1, n))])[_SLOT_ANGLE]
+        g_d = np.sum(V * r[:, 1:].reshape(3, 1, 5, 3, n), axis=(0, 3)) + w2 * a_pad
+        # Digit-pose blocks: translation rows sum the angle columns, rotation rows sum
+        # label x column (from v^T (-[q]x) = (q x v)^T); g_d is the eliminated right side.
+        B = np.concatenate([V.sum(axis=3), _cross(labels, V).sum(axis=3), g_d[None]])
+        Vr = V.transpose(1, 2, 0, 3, 4).reshape(5, 5, 9, n)
+        A_dd = np.einsum("sdjn,tdjn->stdn", Vr, Vr)
+        A_dd[diag5, diag5] += w2 + damping
+        U, Bp = _eliminate(A_dd.reshape(5, 5, -1), B.transpose(1, 0, 2, 3).reshape(5, 7, -1))
+        P = Bp.reshape(5, 7, 5, n)
+        Ps = P[:, :6] / U[diag5, diag5].reshape(5, 1, 5, n)
+        # Pose block of the 16 labels' [I, -[q]x] rows, in closed form, less the digits.
+        qs = q.sum(axis=1)
+        S = -np.einsum("sidn,sjdn->ijn", Ps, P[:, :6])
+        S[:3, :3] += N_ICVL_JOINTS * np.eye(3)[:, :, None]
+        skew = np.zeros((3, 3, n))
+        skew[0, 1], skew[0, 2], skew[1, 2] = qs[2], -qs[1], qs[0]
+        skew[1, 0], skew[2, 0], skew[2, 1] = -qs[2], qs[1], -qs[0]
+        S[:3, 3:] += skew
+        S[3:, :3] -= skew
+        S[3:, 3:] -= np.einsum("ikn,jkn->ijn", q, q)
+        S[3 + diag5[:3], 3 + diag5[:3]] += np.sum(q**2, axis=(0, 1))
+        S[diag6, diag6] += damping
+        h = np.concatenate([r.sum(axis=1), _cross(q, r).sum(axis=1)])
+        h -= np.einsum("sidn,sdn->in", Ps, P[:, 6])
+        U6, h6 = _eliminate(S, h[:, None])
+        x_p = _back_substitute(U6, h6[:, 0])  # (6, n)
+        y_d = P[:, 6] - np.einsum("sidn,in->sdn", P[:, :6], x_p)
+        x_d = _back_substitute(U, y_d.reshape(5, -1)).reshape(25, n)[_ANGLE_SLOT]
+        t_new = t - np.sum(R * x_p[None, :3], axis=1)
+        turn = matrix_from_quaternion(quaternion_from_rotvec(-x_p[3:].T)).transpose(1, 2, 0)
+        R_new = np.sum(R[:, :, None] * turn[None], axis=1)
+        a_new = np.clip(angles - x_d, lo, hi)
+        q_new, r_new, joints_new, c_new = cost(R_new, t_new, a_new)
+        # Keep a frame's step only where it lowers its cost; damp more where it does not.
+        better = c_new <= c
+        R = np.where(better, R_new, R)
+        t = np.where(better, t_new, t)
+        angles = np.where(better, a_new, angles)
+        q = np.where(better, q_new, q)
+        r = np.where(better, r_new, r)
+        joints = np.where(better, joints_new, joints)
+        c = np.where(better, c_new, c)
         damping = np.where(better, damping * 0.3, damping * 10.0).clip(1e-9, 1e3)
-    return R, t, angles
+    return R.transpose(2, 0, 1), t.T, angles.T
 
 
 def icvl_angles_from_points(points: np.ndarray) -> np.ndarray:

@@ -7,7 +7,7 @@ from pathlib import Path
 import pytest
 
 from handctl.config.rig import SIM_RIG_HEADER, load_rig, rig_to_toml, sim_rig
-from handctl.devices.sim import SimGloveConfig, SimImuConfig
+from handctl.sim.devices import SimGloveConfig, SimImuConfig
 from handctl.errors import ConfigError
 
 SIM_TOML = Path(__file__).resolve().parents[2] / "configs" / "rig" / "sim.toml"

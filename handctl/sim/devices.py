@@ -1,5 +1,8 @@
 """Simulated devices: the rig's sensors, backed by one shared simulated world.
 
+They live in :mod:`handctl.sim` rather than :mod:`handctl.devices` because they are the one
+place that writes ground truth (``/truth/*``) into a take, next to the simulator producing it.
+
 Every ``sim_*`` device of a take reads from the same :class:`~handctl.sim.world.SimWorld`
 (subject, motion, scene), built by whichever device connects first, so their streams describe one
 consistent reality. Each device adds what a real link adds: an acquisition latency with jitter
