@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handctl.errors import ConfigError, HandctlError, ShapeError
+from handctl.errors import ConfigError, ShapeError
 from handctl.sim.camera_model import CameraIntrinsics
 
 _NEAR_EPS_M = 1e-4
@@ -976,27 +976,14 @@ def save_depth_png(
     Path
         The file written.
     """
-    import cv2
+    from handctl.session.preview import depth_to_bgr, write_png
 
     depth = np.asarray(depth_mm)
-    if depth.ndim != 2:
-        raise ShapeError(f"depth_mm must be a 2-D image, got shape {depth.shape}")
-    valid = depth > 0
-    grey = np.zeros(depth.shape, dtype=np.uint8)
-    if np.any(valid):
-        lo, hi = np.percentile(depth[valid], [1, 99])
-        span = max(float(hi - lo), 1.0)
-        scaled = np.clip((depth.astype(np.float32) - lo) / span, 0.0, 1.0)
-        grey = np.round(255 * (1.0 - scaled)).astype(np.uint8)  # near = warm colours
-    image = cv2.applyColorMap(grey, cv2.COLORMAP_TURBO)
-    image[~valid] = 0
+    image = depth_to_bgr(depth)
     if labels is not None:
         lab = np.asarray(labels)
         if lab.shape != depth.shape:
             raise ShapeError(f"labels have shape {lab.shape}, depth {depth.shape}")
         lab_img = _LABEL_COLOURS_BGR[np.clip(lab, 0, len(_LABEL_COLOURS_BGR) - 1)]
         image = np.concatenate([image, lab_img], axis=1)
-    out = Path(path).with_suffix(".png")
-    if not cv2.imwrite(str(out), image):
-        raise HandctlError(f"could not write depth image to {out}")
-    return out
+    return write_png(Path(path).with_suffix(".png"), image)
