@@ -152,6 +152,14 @@ class Recorder:
         threads: list[threading.Thread] = []
         t_wall0 = time.monotonic()
         last_log_ns = clock.start_ns
+
+        def write(batch: Sequence[Reading]) -> None:
+            nonlocal last_log_ns
+            for reading in batch:
+                writer.write(reading.topic, reading.sample, reading.log_time_ns)
+                counts[reading.topic] = counts.get(reading.topic, 0) + 1
+                last_log_ns = max(last_log_ns, reading.log_time_ns)
+
         restore = self._install_signal_handlers()
         try:
             writer.add_json_metadata("session", self._session_record(clock))
@@ -176,10 +184,7 @@ class Recorder:
                 except queue.Empty:
                     batch = None
                 if batch:
-                    for reading in batch:
-                        writer.write(reading.topic, reading.sample, reading.log_time_ns)
-                        counts[reading.topic] = counts.get(reading.topic, 0) + 1
-                        last_log_ns = max(last_log_ns, reading.log_time_ns)
+                    write(batch)
                 recorded_s = (last_log_ns - clock.start_ns) * 1e-9
                 now = time.monotonic()
                 if self._progress is not None and now >= next_progress:
@@ -198,13 +203,9 @@ class Recorder:
             # Whatever the threads queued before they stopped still belongs to the take.
             while True:
                 try:
-                    batch = batches.get_nowait()
+                    write(batches.get_nowait())
                 except queue.Empty:
                     break
-                for reading in batch:
-                    writer.write(reading.topic, reading.sample, reading.log_time_ns)
-                    counts[reading.topic] = counts.get(reading.topic, 0) + 1
-                    last_log_ns = max(last_log_ns, reading.log_time_ns)
             recorded_s = (last_log_ns - clock.start_ns) * 1e-9
             devices_report = {name: h.to_dict() for name, h in health.items()}
             writer.add_json_metadata(
@@ -253,7 +254,7 @@ class Recorder:
 
         def on_term(signum: int, frame: object) -> None:
             self._log("SIGTERM: ending the take")
-            self._stop.set()
+            self.stop()
 
         signal.signal(signal.SIGTERM, on_term)
         return lambda: signal.signal(signal.SIGTERM, previous)

@@ -72,3 +72,44 @@ def test_sigkill_loses_at_most_about_a_second(
     assert (last - first) * 1e-9 > 2.0
     assert topics["/imu/head"].count > 150
     assert topics["/camera/depth/image_raw"].count > 45
+
+
+def test_sigterm_ends_the_take_with_a_complete_file(tmp_path: Path) -> None:
+    take = tmp_path / "stopped.mcap"
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "handctl.cli.main",
+            "record",
+            "--quiet",
+            "--realtime",
+            "--scenario",
+            "npose",
+            "--duration",
+            "60",
+            "--set",
+            "sim.icvl_dir=''",
+            "--out",
+            str(take),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while (not take.exists() or take.stat().st_size < 100_000) and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+            time.sleep(0.1)
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "interrupted" in err
+    with SessionReader(take) as reader:  # complete: readable without recover
+        assert reader.json_metadata("recording")["interrupted"] is True
+        assert reader.topics()["/imu/head"].count > 50
