@@ -24,7 +24,10 @@ position in the hand frame and the thumb's CMC position are estimated for the se
 alternating with fits of a subset of frames. A weak prior towards the open hand settles what
 the labels leave open (the thumb's axial rotation when it is straight). DIP flexion is labelled
 (DIP and tip are both there), so no PIP-DIP coupling is assumed. Angles are clipped to
-:data:`handctl.body.ANGLE_LIMITS`.
+:data:`handctl.body.ANGLE_LIMITS`. All frames of all sequences are fitted together, with the
+analytic Jacobian of a frames-last rewrite of the model's digit kinematics (the tests hold it
+to ``forward_kinematics`` and its finite differences); the two test sequences take well under
+a second.
 
 The labelled hand is the mirror image of the right-hand model: fitted as given, the fingers
 must bend backwards and residuals reach 10-40 mm; mirrored (x -> -x) the fit leaves about 4 mm
@@ -33,7 +36,11 @@ per joint. A reflection keeps every joint angle, so the points are mirrored befo
 Limits: finger flexion and abduction are well determined (on labels made from the model the
 fit recovers them to about 0.01 rad). The thumb is not: without a CMC label its MCP flexion
 trades off against the CMC angles and ends at its hyperextension limit in most real frames, so
-the thumb angles are plausible motion, not measurements.
+the thumb angles are plausible motion, not measurements. The fit takes a fixed number of
+steps and has not converged on the real labels by then (40 steps instead of 20 move the angles
+by about 0.015 rad median, 0.08 rad at the 90th percentile, and the palm and thumb-CMC
+estimates still drift by a few mm per round), so the angles are those the fixed procedure
+reaches, not least-squares optima.
 
 The label files carry no timestamps; sequences are taken to be at :data:`ICVL_FRAME_RATE_HZ`.
 """
@@ -52,7 +59,7 @@ from handctl.body import (
     FINGER_CHAINS,
     FINGERS,
     HAND_BONE_RATIOS,
-    JOINT_INDEX,
+    JOINT_NAMES,
     N_ANGLES,
     R_H_T0,
     HandShape,
@@ -60,7 +67,7 @@ from handctl.body import (
     hand_shape_from_anthropometry,
 )
 from handctl.errors import HandctlError
-from handctl.geometry import kabsch, matrix_from_quaternion, quaternion_from_rotvec
+from handctl.geometry import kabsch
 
 ICVL_FX, ICVL_FY, ICVL_CX, ICVL_CY = 240.99, 240.96, 160.0, 120.0
 """ICVL depth camera intrinsics, px."""
@@ -189,27 +196,28 @@ def icvl_hand_shape(points: np.ndarray) -> HandShape:
     return shape.with_bone_lengths(lengths)
 
 
-def _slot_tables() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per slot and digit (thumb first): angle index, centre joint, labels moved.
+def _slot_table() -> np.ndarray:
+    """(5, 5) H_G angle index per slot and digit (thumb first), -1 for padding.
 
-    Returns (5, 5) H_G angle indices (-1 pads the fingers' fifth slot), (5, 5) H_D index of
-    the joint each angle turns about, and (5, 5, 3) whether the angle moves the digit's
-    labelled ``j1``, ``j2``, ``j3``; all indexed [slot, digit].
+    Slots 0-2 hold the angles that turn about the digit's base joint (the fingers' slot 2 is
+    padding), slot 3 the one about ``j1`` and slot 4 the one about ``j2``, so that a slot
+    alone says which of the labels ``j1``, ``j2``, ``j3`` its angle moves.
     """
     angle = np.full((5, 5), -1, dtype=np.intp)
-    centre = np.zeros((5, 5), dtype=np.intp)
-    moves = np.zeros((5, 5, 3), dtype=bool)
     for d, finger in enumerate(FINGERS):
         chain = [int(j) for j in FINGER_CHAINS[d]]
-        specs = [(k, a) for k, a in enumerate(ANGLES) if a.finger == finger]
-        for slot, (k, spec) in enumerate(specs):
-            pos = chain.index(JOINT_INDEX[spec.joint])
-            angle[slot, d], centre[slot, d] = k, chain[pos]
-            moves[slot, d, pos:] = True  # label l sits at chain position l + 1
-    return angle, centre, moves
+        at = [
+            [k for k, a in enumerate(ANGLES) if a.finger == finger and a.joint == JOINT_NAMES[j]]
+            for j in chain[:3]
+        ]
+        if len(at[0]) > 3 or len(at[1]) != 1 or len(at[2]) != 1:
+            raise HandctlError(f"unexpected {finger} joint layout in handctl.body.ANGLES")
+        angle[: len(at[0]), d] = at[0]
+        angle[3, d], angle[4, d] = at[1][0], at[2][0]
+    return angle
 
 
-_SLOT_ANGLE, _SLOT_CENTRE, _SLOT_MOVES = _slot_tables()
+_SLOT_ANGLE = _slot_table()
 # Flat [slot, digit] index of every angle, to gather a per-digit step back into angle order.
 _ANGLE_SLOT = np.array([int(np.flatnonzero(_SLOT_ANGLE.ravel() == k)[0]) for k in range(N_ANGLES)])
 _FINGER_ABD = np.array([ANGLE_INDEX[f"{f}_mcp_abd"] for f in FINGERS[1:]])
@@ -234,54 +242,95 @@ def _finger_abduction(shape: HandShape) -> tuple[np.ndarray, np.ndarray]:
     return plane[0], plane[1] - plane[0]
 
 
-def _joint_axes(angles: np.ndarray, abduction: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
-    """Unit rotation axis in H of every angle at ``angles``.
+def _kinematics(
+    angles: np.ndarray,
+    bones: np.ndarray,
+    bases: np.ndarray,
+    abduction: tuple[np.ndarray, np.ndarray],
+) -> tuple[np.ndarray, np.ndarray]:
+    """The digit chains of :func:`handctl.body.forward_kinematics` and every angle's axis.
 
-    ``d joint / d angle = axis x (joint - centre)`` for every joint the angle moves. The axes
-    follow the rotation order of :func:`handctl.body.forward_kinematics` (fingers
+    The same map written with per-angle sines and cosines on frames-last arrays instead of
+    stacked 3 x 3 products, several times faster for the fit's thousands of frames: fingers
     ``Rx(splay + gain abd) Rz(mcp) Rz(pip) Rz(dip)``, thumb ``R_H_T0 Rx(abd) Rz(flex)
-    Ry(-rot) Rz(mcp) Rz(ip)``); tests check them against its finite differences.
+    Ry(-rot) Rz(mcp) Rz(ip)``, each bone along its segment's y axis. ``d joint / d angle =
+    axis x (joint - centre)`` for every joint the angle moves. Tests check both against
+    ``forward_kinematics`` and its finite differences.
 
     Parameters
     ----------
     angles : (21, n)
         rad, frames last.
+    bones : (5, 3, n)
+        :attr:`HandShape.bone_lengths_m` per frame, m.
+    bases : (3, 5, n)
+        :attr:`HandShape.base_offsets_m` per frame, transposed, m.
     abduction : ((4,), (4,))
-        :func:`_finger_abduction` of the hand shape.
+        :func:`_finger_abduction` (the model's resting splay and abduction gain).
 
     Returns
     -------
-    (3, 22, n)
-        Axis (x, y, z) per angle and frame; angle row 21 is zero (the padding of
-        :data:`_SLOT_ANGLE`).
+    chain : (3, 5, 4, n)
+        Base, ``j1``, ``j2``, ``j3`` of each digit (thumb first) in H, m.
+    axes : (3, 21, n)
+        Unit rotation axis per angle in H.
     """
     splay, gain = abduction
-    axes = np.zeros((3, N_ANGLES + 1, angles.shape[1]))
+    n = angles.shape[1]
+    chain = np.empty((3, 5, 4, n))
+    chain[:, :, 0] = bases
+    axes = np.zeros((3, N_ANGLES, n))
+    # Fingers: segment k points along Rx(alpha) Rz(beta_k) y, beta_k the summed flexions.
     alpha = splay[:, None] + gain[:, None] * angles[_FINGER_ABD]  # (4, n)
+    sa, ca = np.sin(alpha)[:, None], np.cos(alpha)[:, None]
+    flex = angles[_FINGER_FLEX]  # (4, 3, n)
+    beta = np.stack([flex[:, 0], flex[:, 0] + flex[:, 1], flex[:, 0] + flex[:, 1] + flex[:, 2]], 1)
+    sb, cb = np.sin(beta), np.cos(beta)
+    steps = bones[1:] * np.stack([-sb, cb * ca, cb * sa])  # (3, 4, 3, n)
+    chain[:, 1:, 1] = chain[:, 1:, 0] + steps[:, :, 0]
+    chain[:, 1:, 2] = chain[:, 1:, 1] + steps[:, :, 1]
+    chain[:, 1:, 3] = chain[:, 1:, 2] + steps[:, :, 2]
     axes[0, _FINGER_ABD] = gain[:, None]
-    axes[1, _FINGER_FLEX] = -np.sin(alpha)[:, None]
-    axes[2, _FINGER_FLEX] = np.cos(alpha)[:, None]
-    a, f, r = (angles[_THUMB[k]] for k in ("cmc_abd", "cmc_flex", "rot"))
-    ca, sa, cf, sf, cr, sr = np.cos(a), np.sin(a), np.cos(f), np.sin(f), np.cos(r), np.sin(r)
-    # In T0: Rx(a) z, -Rx(a) Rz(f) y and Rx(a) Rz(f) Ry(-r) z.
-    v = (-sr * cf, -sr * sf, cr)
+    axes[1, _FINGER_FLEX] = -sa
+    axes[2, _FINGER_FLEX] = ca
+    # Thumb: T1 = R_H_T0 Rx(a) Rz(f) Ry(-r) with columns x1, y1, z1; the metacarpal points
+    # along y1, the phalanges along T1 Rz(mcp) y and T1 Rz(mcp + ip) y.
+    a, f, r, m, i = (
+        angles[_THUMB[k]] for k in ("cmc_abd", "cmc_flex", "rot", "mcp_flex", "ip_flex")
+    )
+    sa, ca, sf, cf, sr, cr = np.sin(a), np.cos(a), np.sin(f), np.cos(f), np.sin(r), np.cos(r)
+    x1 = R_H_T0 @ np.stack([cr * cf, cr * sf * ca - sr * sa, cr * sf * sa + sr * ca])
+    y1 = R_H_T0 @ np.stack([-sf, cf * ca, cf * sa])
+    z1 = R_H_T0 @ np.stack([-sr * cf, -sr * sf * ca - cr * sa, -sr * sf * sa + cr * ca])
+    b = np.stack([m, m + i])
+    d23 = -np.sin(b) * x1[:, None] + np.cos(b) * y1[:, None]  # (3, 2, n)
+    chain[:, 0, 1] = chain[:, 0, 0] + bones[0, 0] * y1
+    chain[:, 0, 2] = chain[:, 0, 1] + bones[0, 1] * d23[:, 0]
+    chain[:, 0, 3] = chain[:, 0, 2] + bones[0, 2] * d23[:, 1]
     axes[:, _THUMB["cmc_abd"]] = R_H_T0[:, :1]
     axes[:, _THUMB["cmc_flex"]] = R_H_T0 @ np.stack([np.zeros_like(a), -sa, ca])
-    axes[:, _THUMB["rot"]] = R_H_T0 @ np.stack([sf, -cf * ca, -cf * sa])
-    mcp = R_H_T0 @ np.stack([v[0], v[1] * ca - v[2] * sa, v[1] * sa + v[2] * ca])
-    axes[:, _THUMB["mcp_flex"]] = mcp
-    axes[:, _THUMB["ip_flex"]] = mcp
-    return axes
+    axes[:, _THUMB["rot"]] = -y1
+    axes[:, _THUMB["mcp_flex"]] = z1
+    axes[:, _THUMB["ip_flex"]] = z1
+    return chain, axes
 
 
-def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Cross product over the first axis (x, y, z), the rest broadcast."""
-    return np.stack(
-        [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-    )
+def _cross(a: np.ndarray, b: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """Cross product over the first axis (x, y, z), the rest broadcast; into ``out`` if given.
+
+    np.cross moves the axis to the end and back, several times slower on frames-last arrays.
+    """
+    if out is None:
+        out = np.empty(np.broadcast_shapes(a.shape, b.shape))
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]
+    return out
 
 
-def _eliminate(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _eliminate(
+    A: np.ndarray, B: np.ndarray, diagonal: np.ndarray | float = 0.0
+) -> tuple[np.ndarray, np.ndarray]:
     """Forward Gaussian elimination of a batch of symmetric positive definite systems.
 
     Without pivoting (stable for SPD matrices), unrolled over the matrix size and vectorised
@@ -293,6 +342,8 @@ def _eliminate(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     ----------
     A : (m, m, N)
     B : (m, r, N)
+    diagonal : (N,) or float
+        Added to A's diagonal first.
 
     Returns
     -------
@@ -301,9 +352,11 @@ def _eliminate(A: np.ndarray, B: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     (m, r, N)
         ``L^-1 B``.
     """
+    m = A.shape[0]
     U = A.copy()
+    U[np.arange(m), np.arange(m)] += diagonal
     X = B.copy()
-    for j in range(A.shape[0] - 1):
+    for j in range(m - 1):
         f = U[j + 1 :, j] / U[j, j]
         U[j + 1 :, j + 1 :] -= f[:, None] * U[j, j + 1 :][None]
         X[j + 1 :] -= f[:, None] * X[j][None]
@@ -321,81 +374,169 @@ def _back_substitute(U: np.ndarray, y: np.ndarray) -> np.ndarray:
     return x
 
 
-def _fit_frames(
-    points: np.ndarray, shape: HandShape, palm_H: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Fit pose and angles of every frame; returns (R (T,3,3), t (T,3), angles (T,21)).
+def _rotation_step(R: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """``R exp([w]x)`` for R (3, 3, n) and rotation vectors w (3, n), rad (Rodrigues)."""
+    theta = np.sqrt(np.sum(w**2, axis=0))
+    a = np.sinc(theta / np.pi)  # sin(theta) / theta
+    b = 0.5 * np.sinc(theta / (2.0 * np.pi)) ** 2  # (1 - cos(theta)) / theta^2
+    K = np.zeros((3, 3, w.shape[1]))
+    K[0, 1], K[0, 2], K[1, 2] = -w[2], w[1], -w[0]
+    K[1, 0], K[2, 0], K[2, 1] = w[2], -w[1], w[0]
+    E = a * K + b * np.einsum("ijn,jkn->ikn", K, K)
+    E[0, 0] += 1.0
+    E[1, 1] += 1.0
+    E[2, 2] += 1.0
+    return np.einsum("ijn,jkn->ikn", R, E)
 
-    Damped Gauss-Newton on all frames at once with the analytic Jacobian; arrays keep the
-    frame axis last so that every operation runs over contiguous frames. The residuals are
-    turned into the hand frame by the current rotation and the translation step is taken in
-    that frame: both are rotations of the least-squares problem, which leave the steps
-    unchanged and make the pose columns ``[I, -[q]x]``. A digit's angles move only its own
-    three labels, so the normal equations are solved by eliminating the five per-digit blocks
-    (5 x 5, the fingers' fifth slot padding) and then the 6 x 6 pose system that remains.
+
+def _normal_equations(
+    q: np.ndarray, r: np.ndarray, chain: np.ndarray, axes: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Normal equations of the fit without damping and prior, per frame, frames last.
+
+    The residuals are in the hand frame (see :func:`_fit_frames`), so the pose columns of a
+    label q are ``[I, -[q]x]`` and an angle's column is ``axis x (q - centre)`` where the angle
+    moves q.
+
+    Parameters
+    ----------
+    q, r : (3, 16, n)
+        Model labels and residuals in H, m.
+    chain, axes : (3, 5, 4, n), (3, 21, n)
+        :func:`_kinematics` of the angles.
+
+    Returns
+    -------
+    A_dd : (5, 5, 5, n)
+        Per-digit angle blocks [slot, slot, digit].
+    B : (5, 7, 5, n)
+        Per slot and digit the angle-pose coupling (translation, rotation) and the gradient.
+    A_pp : (6, 6, n)
+        Pose block.
+    g_p : (6, n)
+        Pose gradient.
     """
-    n = points.shape[0]
-    lo, hi = ANGLE_LIMITS[:, :1], ANGLE_LIMITS[:, 1:]
-    target = np.ascontiguousarray(points.transpose(2, 1, 0))  # (3, 16, n), m
-    abduction = _finger_abduction(shape)
-    w2 = _PRIOR_M_PER_RAD**2
-    diag5, diag6 = np.arange(5), np.arange(6)
+    n = q.shape[2]
+    # Per digit, the rows (5 angle columns, 3 rotation columns, residual) over the 9 label
+    # coordinates [row, digit, xyz, label, n]; their products with the angle rows give the
+    # digit blocks in one pass. The translation columns are unit vectors: their products
+    # are sums over the labels.
+    W = np.empty((9, 5, 3, 3, n))
+    Wx = W.transpose(2, 0, 1, 3, 4)  # the same memory, xyz first
+    ax = np.concatenate([axes, np.zeros((3, 1, n))], axis=1)[:, _SLOT_ANGLE, None]
+    labels = chain[:, :, 1:]  # (3, 5, 3, n)
+    # Slots 0-2 turn about the base and move all labels, slot 3 (j1) the last two, slot 4
+    # (j2) the tip.
+    _cross(ax[:, :3], labels - chain[:, :, :1], out=Wx[:, :3])
+    Wx[:, 3, :, 0] = 0.0
+    _cross(ax[:, 3], labels[:, :, 1:] - chain[:, :, 1:2], out=Wx[:, 3, :, 1:])
+    Wx[:, 4, :, :2] = 0.0
+    _cross(ax[:, 4, :, 0], labels[:, :, 2] - chain[:, :, 2], out=Wx[:, 4, :, 2])
+    # Rotation column c of a label is column c of -[q]x.
+    Wx[:, 5] = np.stack([np.zeros_like(labels[0]), -labels[2], labels[1]])
+    Wx[:, 6] = np.stack([labels[2], np.zeros_like(labels[0]), -labels[0]])
+    Wx[:, 7] = np.stack([-labels[1], labels[0], np.zeros_like(labels[0])])
+    Wx[:, 8] = r[:, 1:].reshape(3, 5, 3, n)
+    rows = W.reshape(9, 5, 9, n)
+    products = np.einsum("sdjn,tdjn->tsdn", rows, rows[:5])  # (slot, row, digit, n)
+    B = np.empty((5, 7, 5, n))
+    B[:, :3] = W[:5].sum(axis=3).transpose(0, 2, 1, 3)
+    B[:, 3:] = products[:, 5:]
+    # Pose block of the 16 labels' [I, -[q]x] rows in closed form.
+    qs = q.sum(axis=1)
+    A_pp = np.zeros((6, 6, n))
+    A_pp[[0, 1, 2], [0, 1, 2]] = N_ICVL_JOINTS
+    A_pp[0, 4], A_pp[0, 5], A_pp[1, 5] = qs[2], -qs[1], qs[0]
+    A_pp[1, 3], A_pp[2, 3], A_pp[2, 4] = -qs[2], qs[1], -qs[0]
+    A_pp[3:, :3] = -A_pp[:3, 3:]
+    A_pp[3:, 3:] = -np.einsum("ikn,jkn->ijn", q, q)
+    A_pp[[3, 4, 5], [3, 4, 5]] += np.sum(q**2, axis=(0, 1))
+    g_p = np.concatenate([r.sum(axis=1), _cross(q, r).sum(axis=1)])
+    return products[:, :5], B, A_pp, g_p
 
-    def cost(R_: np.ndarray, t_: np.ndarray, a_: np.ndarray) -> tuple[np.ndarray, ...]:
-        joints = np.ascontiguousarray(forward_kinematics(a_.T, shape).transpose(2, 1, 0))
-        q = np.empty((3, N_ICVL_JOINTS, a_.shape[1]))
-        q[:, 0] = palm_H[:, None]
-        q[:, 1:] = joints[:, _MODEL_JOINTS]
+
+def _fit_frames(
+    points: list[np.ndarray], shapes: list[HandShape], palms_H: list[np.ndarray]
+) -> list[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """Fit pose and angles of every frame of one or more sequences, all at once.
+
+    Per frame, damped Gauss-Newton over the pose and the 21 angles: it starts from the open
+    hand rigidly aligned to the labels and takes :data:`_ITERATIONS` steps; a step is kept
+    where it does not raise the frame's cost (and the damping drops 0.3 x), else dropped (and
+    the damping grows 10 x). Angles are clipped to their limits after every step.
+
+    All frames run together with the analytic Jacobian, arrays frames last so that every
+    operation runs over contiguous frames. The residuals are turned into the hand frame by
+    the current rotation and the translation step is taken in that frame: both are rotations
+    of the least-squares problem, which leave the steps unchanged and make the pose columns
+    ``[I, -[q]x]``. A digit's angles move only its own three labels, so the normal equations
+    are solved by eliminating the five per-digit blocks (5 x 5, the fingers' slot 2 padding)
+    and then the 6 x 6 pose system that remains.
+
+    Parameters
+    ----------
+    points : list of (T_i, 16, 3)
+        Mirrored labels per sequence in the camera frame, m.
+    shapes : list of HandShape
+        Hand shape per sequence.
+    palms_H : list of (3,)
+        Palm label position in H per sequence, m.
+
+    Returns
+    -------
+    list of (R (T_i, 3, 3), t (T_i, 3), angles (T_i, 21))
+        Per sequence: hand pose in the camera frame (m) and angles (rad).
+    """
+    sizes = [p.shape[0] for p in points]
+    pts = np.concatenate(points)
+    n = pts.shape[0]
+
+    def per_frame(values: list[np.ndarray]) -> np.ndarray:
+        return np.repeat(np.stack(values, axis=-1), sizes, axis=-1)
+
+    bones = per_frame([s.bone_lengths_m for s in shapes])
+    bases = per_frame([s.base_offsets_m.T for s in shapes])
+    palm = per_frame(palms_H)
+    lo, hi = ANGLE_LIMITS[:, :1], ANGLE_LIMITS[:, 1:]
+    target = np.ascontiguousarray(pts.transpose(2, 1, 0))  # (3, 16, n), m
+    abduction = _finger_abduction(shapes[0])  # the same for every shape
+    w2 = _PRIOR_M_PER_RAD**2
+
+    def evaluate(R_: np.ndarray, t_: np.ndarray, a_: np.ndarray) -> tuple[np.ndarray, ...]:
+        # Model labels q, residuals r (both in H), chain, axes and cost of every frame.
+        chain, axes = _kinematics(a_, bones, bases, abduction)
+        q = np.empty((3, N_ICVL_JOINTS, n))
+        q[:, 0] = palm
+        q[:, 1:] = chain[:, :, 1:].reshape(3, -1, n)
         d = target - t_[:, None, :]
         r = q - (R_[0, :, None] * d[0] + R_[1, :, None] * d[1] + R_[2, :, None] * d[2])
-        return q, r, joints, np.sum(r**2, axis=(0, 1)) + w2 * np.sum(a_**2, axis=0)
+        return q, r, chain, axes, np.sum(r**2, axis=(0, 1)) + w2 * np.sum(a_**2, axis=0)
 
-    q, _, _, _ = cost(np.eye(3)[:, :, None], np.zeros((3, 1)), np.zeros((N_ANGLES, 1)))
-    start = kabsch(points, np.broadcast_to(q[:, :, 0].T, points.shape))
-    R, t = start.R_a_b.transpose(1, 2, 0), start.t_a_b.T  # (3, 3, n), (3, n)
     angles = np.zeros((N_ANGLES, n))
+    q = evaluate(np.eye(3)[:, :, None], np.zeros((3, 1)), angles)[0]
+    start = kabsch(pts, q.transpose(2, 1, 0))
+    R, t = start.R_a_b.transpose(1, 2, 0), start.t_a_b.T  # (3, 3, n), (3, n)
     damping = np.full(n, 1e-3)
-    q, r, joints, c = cost(R, t, angles)
+    q, r, chain, axes, c = evaluate(R, t, angles)
+    diag5 = np.arange(5)
     for _ in range(_ITERATIONS):
-        # Angle columns (xyz, slot, digit, label, n): axis x (label - centre) where it moves.
-        axes = _joint_axes(angles, abduction)[:, _SLOT_ANGLE]
-        labels = q[:, 1:].reshape(3, 1, 5, 3, n)
-        V = _cross(axes[:, :, :, None], labels - joints[:, _SLOT_CENTRE][:, :, :, None])
-        V *= _SLOT_MOVES[None, :, :, :, None]
-        a_pad = np.concatenate([angles, np.zeros((1, n))])[_SLOT_ANGLE]
-        g_d = np.sum(V * r[:, 1:].reshape(3, 1, 5, 3, n), axis=(0, 3)) + w2 * a_pad
-        # Digit-pose blocks: translation rows sum the angle columns, rotation rows sum
-        # label x column (from v^T (-[q]x) = (q x v)^T); g_d is the eliminated right side.
-        B = np.concatenate([V.sum(axis=3), _cross(labels, V).sum(axis=3), g_d[None]])
-        Vr = V.transpose(1, 2, 0, 3, 4).reshape(5, 5, 9, n)
-        A_dd = np.einsum("sdjn,tdjn->stdn", Vr, Vr)
-        A_dd[diag5, diag5] += w2 + damping
-        U, Bp = _eliminate(A_dd.reshape(5, 5, -1), B.transpose(1, 0, 2, 3).reshape(5, 7, -1))
+        A_dd, B, A_pp, g_p = _normal_equations(q, r, chain, axes)
+        B[:, 6] += w2 * np.concatenate([angles, np.zeros((1, n))])[_SLOT_ANGLE]
+        # Eliminate the digits (batch digit x frame), then solve the 6 x 6 pose system left.
+        U, Bp = _eliminate(A_dd.reshape(5, 5, -1), B.reshape(5, 7, -1), w2 + np.tile(damping, 5))
         P = Bp.reshape(5, 7, 5, n)
         Ps = P[:, :6] / U[diag5, diag5].reshape(5, 1, 5, n)
-        # Pose block of the 16 labels' [I, -[q]x] rows, in closed form, less the digits.
-        qs = q.sum(axis=1)
-        S = -np.einsum("sidn,sjdn->ijn", Ps, P[:, :6])
-        S[:3, :3] += N_ICVL_JOINTS * np.eye(3)[:, :, None]
-        skew = np.zeros((3, 3, n))
-        skew[0, 1], skew[0, 2], skew[1, 2] = qs[2], -qs[1], qs[0]
-        skew[1, 0], skew[2, 0], skew[2, 1] = -qs[2], qs[1], -qs[0]
-        S[:3, 3:] += skew
-        S[3:, :3] -= skew
-        S[3:, 3:] -= np.einsum("ikn,jkn->ijn", q, q)
-        S[3 + diag5[:3], 3 + diag5[:3]] += np.sum(q**2, axis=(0, 1))
-        S[diag6, diag6] += damping
-        h = np.concatenate([r.sum(axis=1), _cross(q, r).sum(axis=1)])
-        h -= np.einsum("sidn,sdn->in", Ps, P[:, 6])
-        U6, h6 = _eliminate(S, h[:, None])
+        S = A_pp - np.einsum("sidn,sjdn->ijn", Ps, P[:, :6])
+        h = g_p - np.einsum("sidn,sdn->in", Ps, P[:, 6])
+        U6, h6 = _eliminate(S, h[:, None], damping)
         x_p = _back_substitute(U6, h6[:, 0])  # (6, n)
         y_d = P[:, 6] - np.einsum("sidn,in->sdn", P[:, :6], x_p)
         x_d = _back_substitute(U, y_d.reshape(5, -1)).reshape(25, n)[_ANGLE_SLOT]
+        # The step is -x: translation in H, rotation on the right, angles.
         t_new = t - np.sum(R * x_p[None, :3], axis=1)
-        turn = matrix_from_quaternion(quaternion_from_rotvec(-x_p[3:].T)).transpose(1, 2, 0)
-        R_new = np.sum(R[:, :, None] * turn[None], axis=1)
+        R_new = _rotation_step(R, -x_p[3:])
         a_new = np.clip(angles - x_d, lo, hi)
-        q_new, r_new, joints_new, c_new = cost(R_new, t_new, a_new)
+        q_new, r_new, chain_new, axes_new, c_new = evaluate(R_new, t_new, a_new)
         # Keep a frame's step only where it lowers its cost; damp more where it does not.
         better = c_new <= c
         R = np.where(better, R_new, R)
@@ -403,10 +544,57 @@ def _fit_frames(
         angles = np.where(better, a_new, angles)
         q = np.where(better, q_new, q)
         r = np.where(better, r_new, r)
-        joints = np.where(better, joints_new, joints)
+        chain = np.where(better, chain_new, chain)
+        axes = np.where(better, axes_new, axes)
         c = np.where(better, c_new, c)
         damping = np.where(better, damping * 0.3, damping * 10.0).clip(1e-9, 1e3)
-    return R.transpose(2, 0, 1), t.T, angles.T
+    cuts = np.cumsum(sizes)[:-1]
+    return list(
+        zip(
+            np.split(R.transpose(2, 0, 1), cuts),
+            np.split(t.T, cuts),
+            np.split(angles.T, cuts),
+            strict=True,
+        )
+    )
+
+
+def _sequence_angles(sequences: list[np.ndarray]) -> list[np.ndarray]:
+    """H_G angles of ICVL sequences, each with its own hand shape (fitted together for speed).
+
+    Parameters
+    ----------
+    sequences : list of (T_i, 16, 3)
+        Labelled joints in the camera frame per sequence, m.
+
+    Returns
+    -------
+    list of (T_i, 21) float64
+        Angles per sequence, rad, within ``ANGLE_LIMITS``.
+    """
+    points = []
+    for seq in sequences:
+        pts = np.asarray(seq, dtype=float)
+        if pts.ndim != 3 or pts.shape[1:] != (N_ICVL_JOINTS, 3) or pts.shape[0] == 0:
+            raise IcvlFormatError(f"ICVL points must have shape (T, 16, 3), got {pts.shape}")
+        # The labels are a mirror image of the right-hand model (module docstring).
+        points.append(pts * np.array([-1.0, 1.0, 1.0]))
+    shapes = [icvl_hand_shape(p) for p in points]
+    palms_H = [s.palm_centre_m.copy() for s in shapes]
+    # The palm label's place in H is one point per sequence: estimate it on every few frames.
+    subsets = [p[:: max(1, p.shape[0] // _PALM_FRAMES)] for p in points]
+    for _ in range(_PALM_ROUNDS):
+        fits = _fit_frames(subsets, shapes, palms_H)
+        for i, ((R, t, fitted), subset) in enumerate(zip(fits, subsets, strict=True)):
+            # Where the fitted hands put the palm and thumb-MCP labels, in H, against the model.
+            labels_H = np.einsum("tji,tkj->tki", R, subset[:, :2, :] - t[:, None, :])
+            palms_H[i] = labels_H[:, 0].mean(axis=0)
+            thumb_mcp = forward_kinematics(fitted, shapes[i])[:, _MODEL_JOINTS[0]]
+            offsets = shapes[i].base_offsets_m.copy()
+            offsets[0] += (labels_H[:, 1] - thumb_mcp).mean(axis=0)
+            shapes[i] = dataclasses.replace(shapes[i], base_offsets_m=offsets)
+    fits = _fit_frames(points, shapes, palms_H)
+    return [np.clip(angles, ANGLE_LIMITS[:, 0], ANGLE_LIMITS[:, 1]) for _, _, angles in fits]
 
 
 def icvl_angles_from_points(points: np.ndarray) -> np.ndarray:
@@ -422,26 +610,7 @@ def icvl_angles_from_points(points: np.ndarray) -> np.ndarray:
     (T, 21) float64
         Angles in :data:`handctl.body.ANGLE_NAMES` order, rad, within ``ANGLE_LIMITS``.
     """
-    pts = np.asarray(points, dtype=float)
-    if pts.ndim != 3 or pts.shape[1:] != (N_ICVL_JOINTS, 3) or pts.shape[0] == 0:
-        raise IcvlFormatError(f"ICVL points must have shape (T, 16, 3), got {pts.shape}")
-    # The labels are a mirror image of the right-hand model (module docstring).
-    pts = pts * np.array([-1.0, 1.0, 1.0])
-    shape = icvl_hand_shape(pts)
-    palm_H = shape.palm_centre_m.copy()
-    # The palm label's place in H is one point per sequence: estimate it on every few frames.
-    subset = pts[:: max(1, pts.shape[0] // _PALM_FRAMES)]
-    for _ in range(_PALM_ROUNDS):
-        R, t, fitted = _fit_frames(subset, shape, palm_H)
-        # Where the fitted hands put the palm and thumb-MCP labels, in H, against the model.
-        labels_H = np.einsum("tji,tkj->tki", R, subset[:, :2, :] - t[:, None, :])
-        palm_H = labels_H[:, 0].mean(axis=0)
-        thumb_mcp = forward_kinematics(fitted, shape)[:, _MODEL_JOINTS[0]]
-        offsets = shape.base_offsets_m.copy()
-        offsets[0] += (labels_H[:, 1] - thumb_mcp).mean(axis=0)
-        shape = dataclasses.replace(shape, base_offsets_m=offsets)
-    _R, _t, angles = _fit_frames(pts, shape, palm_H)
-    return np.clip(angles, ANGLE_LIMITS[:, 0], ANGLE_LIMITS[:, 1])
+    return _sequence_angles([points])[0]
 
 
 def load_icvl_angles(path: str | Path) -> np.ndarray:
@@ -489,4 +658,5 @@ def icvl_sequences(data_dir: str | Path) -> dict[str, np.ndarray]:
     files = sorted(d.glob("test_seq_*.txt"))
     if not files:
         raise IcvlFormatError(f"no ICVL sequence files (test_seq_*.txt) in {d}")
-    return {f.stem: load_icvl_angles(f) for f in files}
+    labels = [icvl_to_camera(read_icvl_labels(f)) for f in files]
+    return {f.stem: a for f, a in zip(files, _sequence_angles(labels), strict=True)}
