@@ -1,0 +1,1 @@
+"""Depth perception: hand crop, depth-to-pose network, heatmap confidence."""
