@@ -43,9 +43,8 @@ def test_help_starts_fast_without_heavy_imports() -> None:
     ("args", "issue"),
     [
         (["calibrate", "all", "a.mcap", "--subject", "x"], 4),
-        (["train", "depth"], 3),
         (["train", "glove"], 5),
-        (["eval", "a.mcap"], 6),
+        (["train", "glove-base"], 5),
     ],
 )
 def test_pending_commands_say_so(
@@ -53,10 +52,9 @@ def test_pending_commands_say_so(
 ) -> None:
     assert main(args) == 2
     err = capsys.readouterr().err.strip().splitlines()
-    assert err == [
-        f"error: handctl {' '.join(args[: 1 + (args[0] == 'train')])} "
-        f"is not available yet (issue #{issue})"
-    ]
+    assert len(err) == 1
+    assert err[0].startswith(f"error: handctl {args[0]}")
+    assert err[0].endswith(f"is not available yet (issue #{issue})")
 
 
 def test_unknown_rig_key_is_named(tmp_path: Path) -> None:

@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 
 from handctl.config.rig import SIM_RIG_HEADER, load_rig, rig_to_toml, sim_rig
-from handctl.sim.devices import SimGloveConfig, SimImuConfig
 from handctl.errors import ConfigError
+from handctl.sim.devices import SimGloveConfig, SimImuConfig
 
 SIM_TOML = Path(__file__).resolve().parents[2] / "configs" / "rig" / "sim.toml"
 

@@ -1,0 +1,347 @@
+"""Find the hand in a full depth frame and cut a fixed metric window around it (no truth).
+
+The hand is the far end of the nearest non-planar depth blob: in a head-mounted view the
+forearm enters from an image edge and the hand ends it, occluders are flat boxes, and the room
+(wall, floor, the user's body) lies farther away. A caller-given position hint (e.g. the fusion's
+prediction) replaces the search. The crop is a square window of ``CROP_SIZE_M`` at the hand's
+depth, resampled to the network input, with depth normalised to [-1, 1] within
+``DEPTH_WINDOW_M`` of the centre (denseReg's normalisation; no data and background read +1).
+
+Crop-normalised coordinates ``(U, V, Z)`` (used by the network's targets and outputs) are
+``U = (u - u_c) / (size_px / 2)``, ``V = (v - v_c) / (size_px / 2)`` and
+``Z = (z - z_c) / (CROP_SIZE_M / 2)``: roughly isotropic, one unit is half the window (125 mm).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from handctl.errors import ShapeError
+from handctl.sim.camera_model import CameraIntrinsics
+
+#: Side of the metric crop window, m.
+CROP_SIZE_M = 0.25
+#: Half-width of the depth window around the crop centre mapped to [-1, 1], m.
+DEPTH_WINDOW_M = 0.15
+#: Side of the network input, px.
+INPUT_SIZE = 64
+
+# Search parameters of the hand locator (tuned on simulated frames and the NYU frame).
+_STEP = 4  # downsampling of the frame for the blob search
+_NEAR_M, _FAR_M = 0.12, 1.15  # depth range where a hand can be
+_EDGE_M = 0.03  # neighbouring samples farther apart than this in depth split blobs
+_MIN_AREA_M2 = 0.002  # smallest blob that can hold a visible hand (20 cm^2)
+_PLANAR_RMS_M = 0.0025  # blobs flatter than this (out-of-plane rms) are walls or boards
+_BOARD_AREA_M2 = 0.025  # larger than a hand seen alone (250 cm^2) ...
+_BOARD_ASPECT = 0.6  # ... and squarish (second / first principal spread), not an arm ...
+_BOARD_RMS_M = 0.010  # ... and thin: an occluding board seen at an angle
+_HAND_RADIUS_M = 0.14  # radius of the mean-shift step that moves from fingertip to palm
+_MEAN_SHIFT_STEPS = 1
+_HINT_RADIUS_M = 0.10  # surface within this distance of a hint is the hand
+_BORDER_SAMPLES = 6  # an arm ending this close to the border enters the view there
+
+
+@dataclass(frozen=True)
+class HandCrop:
+    """Where the crop window lies in the frame; maps crop coordinates to the camera frame.
+
+    Attributes
+    ----------
+    found : bool
+        Whether a hand-like blob was found; when False the other fields describe an empty crop.
+    centre_uvz : ndarray, shape (3,)
+        Pixel u, v (px) and depth (m) of the crop centre.
+    size_px : float
+        Side of the square window in frame pixels.
+    box : tuple of 4 int
+        Window ``(u0, v0, u1, v1)`` in frame pixels (may extend past the image).
+    depth_window_m : float
+        Half-width of the depth normalisation window, m.
+    crop_size_m : float
+        Metric side of the window at the centre depth, m.
+    intrinsics : CameraIntrinsics
+        The camera the frame came from.
+    """
+
+    found: bool
+    centre_uvz: np.ndarray
+    size_px: float
+    box: tuple[int, int, int, int]
+    depth_window_m: float
+    crop_size_m: float
+    intrinsics: CameraIntrinsics
+
+    @property
+    def centre_Sc(self) -> np.ndarray:
+        """The crop centre in the camera frame, shape (3,), m."""
+        return self.to_camera(np.zeros((1, 3)))[0]
+
+    def to_camera(self, uvz_n: np.ndarray) -> np.ndarray:
+        """Crop-normalised ``(U, V, Z)`` points to the camera frame Sc.
+
+        Parameters
+        ----------
+        uvz_n : ndarray, shape (N, 3)
+
+        Returns
+        -------
+        ndarray, shape (N, 3), m
+        """
+        p = np.asarray(uvz_n, dtype=np.float64).reshape(-1, 3)
+        uc, vc, zc = self.centre_uvz
+        half = 0.5 * self.size_px
+        u = uc + p[:, 0] * half
+        v = vc + p[:, 1] * half
+        z = zc + p[:, 2] * 0.5 * self.crop_size_m
+        intr = self.intrinsics
+        return np.stack([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z], axis=1)
+
+    def from_camera(self, p_Sc: np.ndarray) -> np.ndarray:
+        """Camera-frame points to crop-normalised ``(U, V, Z)``.
+
+        Parameters
+        ----------
+        p_Sc : ndarray, shape (N, 3), m
+
+        Returns
+        -------
+        ndarray, shape (N, 3)
+        """
+        p = np.asarray(p_Sc, dtype=np.float64).reshape(-1, 3)
+        intr = self.intrinsics
+        z = np.where(np.abs(p[:, 2]) > 1e-6, p[:, 2], 1e-6)
+        u = intr.fx * p[:, 0] / z + intr.cx
+        v = intr.fy * p[:, 1] / z + intr.cy
+        uc, vc, zc = self.centre_uvz
+        half = 0.5 * self.size_px
+        return np.stack(
+            [(u - uc) / half, (v - vc) / half, (p[:, 2] - zc) / (0.5 * self.crop_size_m)], axis=1
+        )
+
+
+def check_frame(depth_mm: np.ndarray, intrinsics: CameraIntrinsics) -> None:
+    """Raise :class:`ShapeError` unless ``depth_mm`` is a uint16 frame of the camera's size."""
+    if not isinstance(intrinsics, CameraIntrinsics):
+        raise ShapeError(f"intrinsics must be CameraIntrinsics, got {type(intrinsics).__name__}")
+    if not isinstance(depth_mm, np.ndarray) or depth_mm.dtype != np.uint16:
+        dtype = getattr(depth_mm, "dtype", type(depth_mm).__name__)
+        raise ShapeError(f"depth image must be a uint16 array in mm, got {dtype}")
+    if depth_mm.shape != intrinsics.shape:
+        raise ShapeError(
+            f"depth image is {depth_mm.shape}, the camera's intrinsics say {intrinsics.shape}"
+        )
+
+
+def _points(z: np.ndarray, us: np.ndarray, vs: np.ndarray, intr: CameraIntrinsics) -> np.ndarray:
+    return np.stack([(us - intr.cx) * z / intr.fx, (vs - intr.cy) * z / intr.fy, z], axis=-1)
+
+
+def _mean_shift(points: np.ndarray, seed: np.ndarray) -> np.ndarray | None:
+    centre = seed
+    for _ in range(_MEAN_SHIFT_STEPS):
+        near = np.sum((points - centre) ** 2, axis=1) < _HAND_RADIUS_M**2
+        if not near.any():
+            return None
+        centre = points[near].mean(axis=0)
+    return centre
+
+
+def locate_hand(
+    depth_mm: np.ndarray, intrinsics: CameraIntrinsics, hint_Sc: np.ndarray | None = None
+) -> np.ndarray | None:
+    """The hand's centre of mass in the camera frame, or None when no hand is in the frame.
+
+    Parameters
+    ----------
+    depth_mm : ndarray, shape (H, W), uint16
+        Depth frame, mm (0 = no data).
+    intrinsics : CameraIntrinsics
+    hint_Sc : ndarray, shape (3,), m, optional
+        A predicted hand position; the hand is then the surface within reach of it.
+
+    Returns
+    -------
+    ndarray, shape (3,), m, or None
+    """
+    import cv2
+
+    check_frame(depth_mm, intrinsics)
+    off = _STEP // 2
+    z = depth_mm[off::_STEP, off::_STEP].astype(np.float32) * 1e-3
+    h, w = z.shape
+    vs, us = np.mgrid[0:h, 0:w].astype(np.float32) * _STEP + off
+    fg = (z > _NEAR_M) & (z < _FAR_M)
+    pixel_area = (_STEP / intrinsics.fx) ** 2  # m^2 per sample at 1 m depth
+
+    if hint_Sc is not None:
+        hint = np.asarray(hint_Sc, dtype=np.float64).reshape(-1)
+        if hint.shape != (3,) or not np.all(np.isfinite(hint)):
+            raise ShapeError(f"hint_Sc must be a finite (3,) point in m, got shape {hint.shape}")
+        pts = _points(z[fg], us[fg], vs[fg], intrinsics)
+        near = np.sum((pts - hint) ** 2, axis=1) < _HINT_RADIUS_M**2
+        if float(np.sum(pts[near, 2] ** 2)) * pixel_area < _MIN_AREA_M2:
+            return None
+        # No mean-shift from a hint: the dense forearm next to the hand would pull it away.
+        return pts[near].mean(axis=0)
+
+    # Split the foreground at depth jumps so that an occluder, the arm and the body separate.
+    jump = np.zeros_like(fg)
+    dzx = np.abs(np.diff(z, axis=1)) > _EDGE_M
+    dzy = np.abs(np.diff(z, axis=0)) > _EDGE_M
+    jump[:, 1:] |= dzx
+    jump[:, :-1] |= dzx
+    jump[1:, :] |= dzy
+    jump[:-1, :] |= dzy
+    n, labels = cv2.connectedComponents((fg & ~jump).astype(np.uint8), connectivity=4)
+    best: tuple[float, np.ndarray, np.ndarray] | None = None
+    for k in range(1, n):
+        mask = labels == k
+        zk = z[mask]
+        area = float(np.sum(zk**2)) * pixel_area
+        if area < _MIN_AREA_M2:
+            continue
+        pts = _points(zk, us[mask], vs[mask], intrinsics)
+        sub = pts[:: max(1, len(pts) // 400)]
+        sv = np.linalg.svd(sub - sub.mean(axis=0), compute_uv=False) / np.sqrt(len(sub))
+        # A flat blob is a wall or a board; a large, squarish, thin one is a board seen at an
+        # angle (two faces). Arms are long and round, a hand alone is small.
+        board = area > _BOARD_AREA_M2 and sv[1] > _BOARD_ASPECT * sv[0] and sv[2] < _BOARD_RMS_M
+        if sv[2] < _PLANAR_RMS_M or board:
+            continue
+        nearness = float(np.percentile(zk, 10))
+        if best is None or nearness < best[0]:
+            m = _BORDER_SAMPLES
+            border = np.zeros_like(mask)
+            border[:m, :] = border[-m:, :] = border[:, :m] = border[:, -m:] = True
+            best = (nearness, pts, pts[(border & mask)[mask]])
+    if best is None:
+        return None
+    _, pts, contact = best
+    if len(contact):
+        # The arm enters at the border: the hand is the blob's far end from the entry.
+        root = contact.mean(axis=0)
+        seed = pts[np.argmax(np.sum((pts - root) ** 2, axis=1))]
+    else:
+        seed = pts.mean(axis=0)
+    return _mean_shift(pts, seed)
+
+
+def crop_at(
+    depth_mm: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    centre_Sc: np.ndarray,
+    *,
+    input_size: int = INPUT_SIZE,
+    crop_size_m: float = CROP_SIZE_M,
+    depth_window_m: float = DEPTH_WINDOW_M,
+) -> tuple[HandCrop, np.ndarray]:
+    """Cut the metric window centred on ``centre_Sc`` and normalise its depth.
+
+    Parameters
+    ----------
+    depth_mm : ndarray, shape (H, W), uint16
+    intrinsics : CameraIntrinsics
+    centre_Sc : ndarray, shape (3,), m
+        Crop centre in the camera frame (its depth must be positive).
+    input_size : int
+        Side of the returned image, px.
+    crop_size_m, depth_window_m : float
+        Window side and depth half-window, m.
+
+    Returns
+    -------
+    HandCrop
+    ndarray, shape (input_size, input_size), float32
+        Depth relative to the centre over ``depth_window_m``, clipped to [-1, 1]; no data +1.
+    """
+    import cv2
+
+    c = np.asarray(centre_Sc, dtype=np.float64).reshape(-1)
+    if c.shape != (3,) or not np.all(np.isfinite(c)) or c[2] <= 0.05:
+        raise ShapeError(f"crop centre must be a finite (3,) point in front of the camera: {c}")
+    uc = intrinsics.fx * c[0] / c[2] + intrinsics.cx
+    vc = intrinsics.fy * c[1] / c[2] + intrinsics.cy
+    size = crop_size_m * intrinsics.fx / c[2]
+    scale = size / input_size
+    u0, v0 = uc - 0.5 * size, vc - 0.5 * size
+    # dst(x, y) = src(u0 + (x + 0.5) * scale - 0.5, ...): pixel centres map to pixel centres.
+    M = np.array([[scale, 0.0, u0 + 0.5 * scale - 0.5], [0.0, scale, v0 + 0.5 * scale - 0.5]])
+    window = cv2.warpAffine(
+        depth_mm,
+        M,
+        (input_size, input_size),
+        flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+        borderMode=cv2.BORDER_CONSTANT,
+        borderValue=0,
+    )
+    rel = (window.astype(np.float32) - np.float32(c[2] * 1000.0)) / np.float32(
+        depth_window_m * 1000.0
+    )
+    image = np.where(window == 0, np.float32(1.0), np.clip(rel, -1.0, 1.0)).astype(np.float32)
+    crop = HandCrop(
+        found=True,
+        centre_uvz=np.array([uc, vc, c[2]]),
+        size_px=float(size),
+        box=(
+            int(np.floor(u0)),
+            int(np.floor(v0)),
+            int(np.ceil(u0 + size)),
+            int(np.ceil(v0 + size)),
+        ),
+        depth_window_m=depth_window_m,
+        crop_size_m=crop_size_m,
+        intrinsics=intrinsics,
+    )
+    return crop, image
+
+
+def empty_crop(
+    intrinsics: CameraIntrinsics, *, input_size: int = INPUT_SIZE
+) -> tuple[HandCrop, np.ndarray]:
+    """The crop returned when no hand is found (``found=False``, an all-background image)."""
+    crop = HandCrop(
+        found=False,
+        centre_uvz=np.full(3, np.nan),
+        size_px=0.0,
+        box=(0, 0, 0, 0),
+        depth_window_m=DEPTH_WINDOW_M,
+        crop_size_m=CROP_SIZE_M,
+        intrinsics=intrinsics,
+    )
+    return crop, np.ones((input_size, input_size), dtype=np.float32)
+
+
+def crop_hand(
+    depth_mm: np.ndarray,
+    intrinsics: CameraIntrinsics,
+    hint_Sc: np.ndarray | None = None,
+    *,
+    input_size: int = INPUT_SIZE,
+    jitter_Sc: np.ndarray | None = None,
+) -> tuple[HandCrop, np.ndarray]:
+    """Locate the hand and crop it (the inference path; training adds ``jitter_Sc``).
+
+    Parameters
+    ----------
+    depth_mm : ndarray, shape (H, W), uint16
+    intrinsics : CameraIntrinsics
+    hint_Sc : ndarray, shape (3,), m, optional
+        Predicted hand position.
+    input_size : int
+        Side of the network input, px.
+    jitter_Sc : ndarray, shape (3,), m, optional
+        Offset added to the located centre (training augmentation).
+
+    Returns
+    -------
+    HandCrop
+    ndarray, shape (input_size, input_size), float32
+    """
+    centre = locate_hand(depth_mm, intrinsics, hint_Sc)
+    if centre is None:
+        return empty_crop(intrinsics, input_size=input_size)
+    if jitter_Sc is not None:
+        centre = centre + np.asarray(jitter_Sc, dtype=np.float64)
+    return crop_at(depth_mm, intrinsics, centre, input_size=input_size)

@@ -1,0 +1,224 @@
+"""From a depth frame to 23 hand joints in the camera frame, each with its heatmap confidence.
+
+:class:`DepthPoseEstimator` chains the hand crop (:mod:`handctl.perception.crop`), the
+denseReg-style network (:mod:`handctl.perception.network`) and the heatmap confidence and
+ambiguity rules of Sec. 4.1 (:mod:`handctl.perception.confidence`). It uses the depth image,
+the intrinsics and an optional caller-given position hint only, never ground truth.
+``torch.set_num_threads`` is left to the caller.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from handctl.errors import ConfigError, ShapeError
+from handctl.perception.crop import HandCrop, check_frame, crop_hand
+from handctl.perception.network import N_JOINTS, NetworkConfig
+from handctl.sim.camera_model import CameraIntrinsics
+
+if TYPE_CHECKING:
+    import torch
+
+    from handctl.perception.confidence import Ambiguity
+
+#: The weights shipped with handctl.
+DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "depth_pose.pt"
+
+
+@dataclass(frozen=True)
+class DepthPose:
+    """The depth camera's estimate of the hand in one frame.
+
+    Attributes
+    ----------
+    joints_Sc : ndarray, shape (23, 3), m
+        Joints in the camera frame (NaN rows only when ``found`` is False).
+    heatmaps : ndarray, shape (23, h, w), float32
+        The network's 2-D heatmaps (the input of the confidence).
+    alpha : ndarray, shape (23,)
+        Heatmap confidence per joint, in [0, 1] (all 0 without a hand).
+    ambiguity : Ambiguity
+        Finger and hand ambiguity from ``alpha``.
+    crop : HandCrop
+        Where the network looked.
+    found : bool
+        Whether a hand was found in the frame.
+    """
+
+    joints_Sc: np.ndarray
+    heatmaps: np.ndarray
+    alpha: np.ndarray
+    ambiguity: Ambiguity
+    crop: HandCrop
+    found: bool
+
+
+class DepthPoseEstimator:
+    """Depth-to-pose network plus confidence, ready for inference.
+
+    Parameters
+    ----------
+    model : torch.nn.Module
+        A network from :func:`handctl.perception.network.build_network`.
+    config : NetworkConfig
+        Its configuration.
+    device : str
+        Torch device of the model.
+    metadata : dict, optional
+        The weights' sidecar (provenance, metrics).
+    """
+
+    def __init__(
+        self,
+        model: torch.nn.Module,
+        config: NetworkConfig,
+        *,
+        device: str = "cpu",
+        metadata: dict[str, Any] | None = None,
+    ) -> None:
+        self.model = model.to(device).eval()
+        self.config = config
+        self.device = device
+        self.metadata = dict(metadata or {})
+        #: Exponent applied to the clamped 2-D heatmaps before the confidence (sidecar key
+        #: ``heatmap_power``; 1: the heatmaps as the network gives them).
+        self.heatmap_power = float(self.metadata.get("heatmap_power", 1.0))
+
+    @classmethod
+    def load(cls, path: str | Path | None = None, *, device: str = "cpu") -> DepthPoseEstimator:
+        """Load weights (a state dict) and their JSON sidecar (same name, ``.json``).
+
+        Parameters
+        ----------
+        path : str or Path, optional
+            The ``.pt`` file; None: the weights shipped in the package.
+        device : str
+            ``cpu`` or ``cuda``.
+
+        Raises
+        ------
+        ConfigError
+            Missing or unreadable weights or sidecar, or weights that do not fit the sidecar.
+        """
+        import torch
+
+        from handctl.perception.network import build_network
+
+        weights = Path(path) if path is not None else DEFAULT_WEIGHTS
+        sidecar = weights.with_suffix(".json")
+        if not weights.is_file():
+            raise ConfigError(f"depth-pose weights not found: {weights}")
+        try:
+            meta = json.loads(sidecar.read_text())
+            config = NetworkConfig(**meta["network"])
+        except FileNotFoundError:
+            raise ConfigError(f"depth-pose weights {weights} have no sidecar {sidecar}") from None
+        except (ValueError, KeyError, TypeError) as exc:
+            raise ConfigError(f"{sidecar}: not a depth-pose sidecar ({exc})") from None
+        try:
+            state = torch.load(weights, map_location=device, weights_only=True)
+            model = build_network(config)
+            model.load_state_dict(state)
+        except (RuntimeError, OSError, ValueError) as exc:
+            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise ConfigError(f"cannot load depth-pose weights {weights}: {first}") from None
+        return cls(model, config, device=device, metadata=meta)
+
+    @property
+    def map_size(self) -> int:
+        """Side of the output heatmaps, px."""
+        return self.config.input_size // 2
+
+    def _no_hand(self, crop: HandCrop) -> DepthPose:
+        from handctl.perception.confidence import ambiguity
+
+        alpha = np.zeros(N_JOINTS)
+        s = self.map_size
+        return DepthPose(
+            joints_Sc=np.full((N_JOINTS, 3), np.nan),
+            heatmaps=np.zeros((N_JOINTS, s, s), dtype=np.float32),
+            alpha=alpha,
+            ambiguity=ambiguity(alpha),
+            crop=crop,
+            found=False,
+        )
+
+    def estimate(
+        self,
+        depth_mm: np.ndarray,
+        intrinsics: CameraIntrinsics,
+        hint_Sc: np.ndarray | None = None,
+    ) -> DepthPose:
+        """Estimate the hand in one frame.
+
+        Parameters
+        ----------
+        depth_mm : ndarray, shape (H, W), uint16
+            Depth in mm (0 = no data), the size the intrinsics give (480x640 for the D435).
+        intrinsics : CameraIntrinsics
+        hint_Sc : ndarray, shape (3,), m, optional
+            Predicted hand position in the camera frame.
+
+        Raises
+        ------
+        ShapeError
+            Wrong dtype, shape, or intrinsics that do not match the image.
+        """
+        hints = None if hint_Sc is None else [hint_Sc]
+        return self.estimate_batch([depth_mm], intrinsics, hints)[0]
+
+    def estimate_batch(
+        self,
+        frames: list[np.ndarray],
+        intrinsics: CameraIntrinsics,
+        hints_Sc: list[np.ndarray | None] | None = None,
+    ) -> list[DepthPose]:
+        """Estimate the hand in several frames of one camera (one network call).
+
+        Parameters
+        ----------
+        frames : list of ndarray, each shape (H, W), uint16
+        intrinsics : CameraIntrinsics
+        hints_Sc : list of (ndarray (3,) or None), optional
+            One hint per frame.
+        """
+        import torch
+
+        from handctl.perception.confidence import ambiguity, joint_confidences
+        from handctl.perception.network import aggregate
+
+        if hints_Sc is not None and len(hints_Sc) != len(frames):
+            raise ShapeError(f"{len(hints_Sc)} hints for {len(frames)} frames")
+        crops: list[tuple[HandCrop, np.ndarray]] = []
+        for i, frame in enumerate(frames):
+            check_frame(frame, intrinsics)
+            hint = None if hints_Sc is None else hints_Sc[i]
+            crops.append(crop_hand(frame, intrinsics, hint, input_size=self.config.input_size))
+        found = [i for i, (c, _) in enumerate(crops) if c.found]
+        results: list[DepthPose | None] = [None] * len(frames)
+        if found:
+            x = torch.from_numpy(np.stack([crops[i][1] for i in found]))[:, None].to(self.device)
+            with torch.inference_mode():
+                out = self.model(x)
+                joints_n = aggregate(out, x, self.config).cpu().numpy()
+                # Heatmaps are non-negative by construction (their targets are); the network's
+                # small negative ripples would otherwise read as background clutter to f_bbg.
+                heat = out["heat2d"].float().clamp_min(0.0).pow(self.heatmap_power).cpu().numpy()
+            for k, i in enumerate(found):
+                crop = crops[i][0]
+                alpha, _features = joint_confidences(heat[k])
+                alpha = np.asarray(alpha, dtype=np.float64)
+                results[i] = DepthPose(
+                    joints_Sc=crop.to_camera(joints_n[k]),
+                    heatmaps=heat[k],
+                    alpha=alpha,
+                    ambiguity=ambiguity(alpha),
+                    crop=crop,
+                    found=True,
+                )
+        return [r if r is not None else self._no_hand(crops[i][0]) for i, r in enumerate(results)]

@@ -1,0 +1,407 @@
+"""Training of the depth-to-pose network: config, loop, checkpoints, outputs.
+
+``handctl train depth`` calls :func:`train`. An output folder holds
+
+- ``config.toml``: the resolved :class:`TrainConfig` (with the git revision in its header);
+- ``data/``: the cached training and validation renders (:mod:`handctl.perception.dataset`);
+- ``checkpoint.pt``: model and optimiser state and the step count after the last finished epoch
+  (``--resume`` continues from it; loaded with ``weights_only=True``);
+- ``metrics.jsonl``: one line per epoch: loss and the validation joint error in mm;
+- ``model.pt`` (state dict) and ``model.json`` (sidecar: config, provenance, metrics).
+
+The shipped default weights (``handctl/perception/weights/depth_pose.pt`` and ``.json``) are
+``model.pt`` and ``model.json`` of the run::
+
+    handctl train depth --out runs/depth/default --epochs 5 --set workers=2 --set threads=1
+
+on a 2-core CPU shared with other work (about 6 min of rendering, 14,147 training samples
+from 200 subjects, then about 12 min of training, 1,110 steps), copied with::
+
+    cp runs/depth/default/model.pt handctl/perception/weights/depth_pose.pt
+    cp runs/depth/default/model.json handctl/perception/weights/depth_pose.json
+
+and ``"heatmap_power": 2.0`` added to the sidecar: the estimator hands the confidence the
+clamped heatmaps squared, chosen on held-out renders so that the ambiguity rules pass clear
+frames (with 1.0 nearly every clear frame reads as ambiguous); the held-out figures measured
+then are stored under ``held_out`` in the sidecar.
+
+The ``tiny`` preset (``--preset tiny``) renders a few frames and trains two steps, for tests.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import datetime as dt
+import json
+import subprocess
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from handctl import __version__
+from handctl.config.fields import doc_field
+from handctl.errors import ConfigError, HandctlError
+from handctl.perception.dataset import DataConfig, Samples, build_dataset
+from handctl.perception.network import NetworkConfig
+
+
+@dataclasses.dataclass
+class ModelConfig:
+    """Size of the network and geometry of its targets (see NetworkConfig)."""
+
+    input_size: int = doc_field(64, "side of the input crop, px (maps are half of it)")
+    width: int = doc_field(16, "channels of the first stage")
+    radius: float = doc_field(0.5, "3-D heatmap and vote radius, crop units (1 = 125 mm)")
+    top_k: int = doc_field(24, "pixels voting for each joint")
+    sigma_px: float = doc_field(1.5, "2-D heatmap target standard deviation, output px")
+
+    def network(self) -> NetworkConfig:
+        """The network configuration."""
+        from handctl.perception.crop import CROP_SIZE_M, DEPTH_WINDOW_M
+
+        return NetworkConfig(
+            input_size=self.input_size,
+            width=self.width,
+            radius=self.radius,
+            depth_scale=DEPTH_WINDOW_M / (0.5 * CROP_SIZE_M),
+            top_k=self.top_k,
+        )
+
+
+@dataclasses.dataclass
+class TrainConfig:
+    """Training of the depth-to-pose network (``handctl train depth``)."""
+
+    epochs: int = doc_field(5, "passes over the training renders")
+    batch_size: int = doc_field(64, "samples per step")
+    lr: float = doc_field(2e-3, "peak learning rate (Adam, one-cycle schedule)")
+    weight_decay: float = doc_field(1e-5, "Adam weight decay")
+    max_steps: int = doc_field(0, "stop after this many steps in all (0: no limit)")
+    loss_heat2d: float = doc_field(1.0, "weight of the 2-D heatmap loss")
+    loss_heat3d: float = doc_field(1.0, "weight of the 3-D heatmap loss")
+    loss_offset: float = doc_field(0.2, "weight of the unit-offset loss")
+    workers: int = doc_field(1, "processes rendering the training data")
+    threads: int = doc_field(
+        0, "torch CPU threads (0: torch's default; 1 is faster on a busy 2-core machine)"
+    )
+    seed: int = doc_field(0, "seed of the initialisation and the batch order")
+    model: ModelConfig = doc_field(ModelConfig(), "network")
+    data: DataConfig = doc_field(DataConfig(), "training renders")
+    val: DataConfig = doc_field(
+        DataConfig(subject_prefix="val", n_takes=12, frames_per_take=40, seed=1),
+        "validation renders (other subjects)",
+    )
+
+
+def tiny_config() -> TrainConfig:
+    """The ``tiny`` preset: a few renders, a small network and two steps (seconds)."""
+    cfg = TrainConfig(epochs=1, batch_size=4, max_steps=2)
+    cfg.model = ModelConfig(input_size=32, width=4, top_k=8)
+    cfg.data = DataConfig(n_takes=1, frames_per_take=6, takes_per_chunk=1, take_duration_s=20.0)
+    cfg.val = DataConfig(
+        subject_prefix="val",
+        n_takes=1,
+        frames_per_take=4,
+        takes_per_chunk=1,
+        take_duration_s=20.0,
+        seed=1,
+    )
+    return cfg
+
+
+PRESETS: dict[str, Callable[[], TrainConfig]] = {"default": TrainConfig, "tiny": tiny_config}
+
+
+def resolve_config(
+    preset: str = "default", path: str | Path | None = None, overrides: list[str] | None = None
+) -> TrainConfig:
+    """The training config: a preset, updated by a TOML file and ``k=v`` overrides.
+
+    Raises
+    ------
+    ConfigError
+        Unknown preset, file problems, unknown keys or bad values.
+    """
+    from handctl.config.loader import apply_overrides, from_mapping, load_toml
+
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown training preset {preset!r} (choose {', '.join(PRESETS)})")
+    data: dict[str, Any] = dataclasses.asdict(PRESETS[preset]())
+    if path is not None:
+        _merge(data, load_toml(path))
+    data = apply_overrides(data, overrides or [])
+    return from_mapping(TrainConfig, data)
+
+
+def _merge(base: dict[str, Any], update: dict[str, Any]) -> None:
+    for k, v in update.items():
+        if isinstance(v, dict) and isinstance(base.get(k), dict):
+            _merge(base[k], v)
+        else:
+            base[k] = v
+
+
+def git_revision() -> str:
+    """The checkout's git revision ('unknown' outside a git checkout)."""
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "--short", "HEAD"],
+            cwd=Path(__file__).resolve().parent,
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        )
+        return out.stdout.strip() or "unknown"
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainResult:
+    """What a training run produced."""
+
+    out_dir: Path
+    model_path: Path
+    epochs_done: int
+    steps_done: int
+    metrics: dict[str, float]
+
+
+def loss_terms(
+    outputs: dict[str, Any], target: dict[str, Any], config: TrainConfig
+) -> dict[str, Any]:
+    """The loss terms of a batch (torch scalars) and their weighted ``total``.
+
+    2-D and 3-D heatmaps: mean squared error over all pixels (3-D only on surface pixels);
+    offsets: mean squared error where the 3-D target is positive (near the joint).
+    """
+    import torch
+
+    valid = target["valid"].float()  # (B, 1, h, w)
+    l2d = torch.mean((outputs["heat2d"] - target["heat2d"]) ** 2)
+    l3d = torch.sum(((outputs["heat3d"] - target["heat3d"]) ** 2) * valid) / (
+        valid.sum() * outputs["heat3d"].shape[1] + 1e-6
+    )
+    near = (target["heat3d"] > 0).float().unsqueeze(2)
+    loff = torch.sum(((outputs["offset"] - target["offset"]) ** 2) * near) / (near.sum() * 3 + 1e-6)
+    total = config.loss_heat2d * l2d + config.loss_heat3d * l3d + config.loss_offset * loff
+    return {"total": total, "heat2d": l2d, "heat3d": l3d, "offset": loff}
+
+
+def joint_errors_mm(
+    pred_n: np.ndarray, samples: Samples, intrinsics: Any, config: ModelConfig
+) -> np.ndarray:
+    """Per-joint errors (N, 23) in mm of crop-normalised predictions against the labels."""
+    from handctl.perception.crop import CROP_SIZE_M, DEPTH_WINDOW_M, HandCrop
+
+    errs = np.empty(pred_n.shape[:2])
+    for i in range(len(samples)):
+        crop = HandCrop(
+            found=True,
+            centre_uvz=samples.centre_uvz[i],
+            size_px=float(samples.size_px[i]),
+            box=(0, 0, 0, 0),
+            depth_window_m=DEPTH_WINDOW_M,
+            crop_size_m=CROP_SIZE_M,
+            intrinsics=intrinsics,
+        )
+        p = crop.to_camera(pred_n[i])
+        errs[i] = 1000.0 * np.linalg.norm(p - samples.joints_Sc[i], axis=1)
+    return errs
+
+
+def evaluate(model: Any, samples: Samples, config: TrainConfig, device: str) -> dict[str, float]:
+    """Validation metrics: mean joint error in mm over frames VISIBLE or PARTIAL."""
+    import torch
+
+    from handctl.perception.network import aggregate
+    from handctl.session.samples import ViewState
+    from handctl.sim.camera_model import realsense_d435_depth
+
+    net_cfg = config.model.network()
+    model.eval()
+    preds = []
+    with torch.inference_mode():
+        for s in range(0, len(samples), 256):
+            x = torch.from_numpy(samples.crops[s : s + 256].astype(np.float32))[:, None].to(device)
+            preds.append(aggregate(model(x), x, net_cfg).cpu().numpy())
+    model.train()
+    pred = np.concatenate(preds) if preds else np.zeros((0, 23, 3))
+    errs = joint_errors_mm(pred, samples, realsense_d435_depth(), config.model)
+    clear = np.isin(samples.view_state, [int(ViewState.VISIBLE), int(ViewState.PARTIAL)])
+    return {
+        "val_joint_error_mm": float(np.mean(errs[clear])) if clear.any() else float("nan"),
+        "val_joint_error_median_mm": float(np.median(errs[clear])) if clear.any() else float("nan"),
+        "val_frames": int(clear.sum()),
+    }
+
+
+def train(
+    config: TrainConfig,
+    out_dir: Path,
+    *,
+    device: str = "cpu",
+    resume: bool = False,
+    progress: Callable[[float, float], None] | None = None,
+    log: Callable[[str], None] | None = None,
+) -> TrainResult:
+    """Render the data (cached), train, validate each epoch and write the outputs.
+
+    Parameters
+    ----------
+    config : TrainConfig
+    out_dir : Path
+        Output folder (created).
+    device : str
+        ``cpu`` or ``cuda``.
+    resume : bool
+        Continue from ``out_dir/checkpoint.pt``.
+    progress : callable, optional
+        ``progress(done_steps, total_steps)``.
+    log : callable, optional
+        Receives one line per epoch.
+
+    Raises
+    ------
+    ConfigError
+        Bad device, unwritable folder, resume without a checkpoint.
+    """
+    import torch
+
+    from handctl.config.dump import dump_toml
+    from handctl.perception.network import build_network, count_parameters, targets
+
+    if device not in ("cpu", "cuda"):
+        raise ConfigError(f"device must be cpu or cuda, got {device!r}")
+    if device == "cuda" and not torch.cuda.is_available():
+        raise ConfigError("device cuda asked for, but torch sees no CUDA device")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"cannot create output folder {out_dir}: {exc.strerror}") from None
+    ckpt_path = out_dir / "checkpoint.pt"
+    if resume and not ckpt_path.is_file():
+        raise ConfigError(f"--resume: no checkpoint in {out_dir}")
+    if config.threads > 0:
+        torch.set_num_threads(config.threads)
+    revision = git_revision()
+    (out_dir / "config.toml").write_text(
+        dump_toml(config, header=f"handctl {__version__} train depth, git {revision}")
+    )
+
+    say = log or (lambda _msg: None)
+    say("rendering training data (cached under data/)")
+    size = config.model.input_size
+    train_set = build_dataset(
+        config.data, out_dir / "data", input_size=size, workers=config.workers
+    )
+    val_set = build_dataset(config.val, out_dir / "data", input_size=size, workers=config.workers)
+    if len(train_set) == 0:
+        raise HandctlError("the training renders hold no sample with a hand")
+    say(f"{len(train_set)} training and {len(val_set)} validation samples")
+
+    torch.manual_seed(config.seed)
+    net_cfg = config.model.network()
+    model = build_network(net_cfg).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    steps_per_epoch = -(-len(train_set) // config.batch_size)
+    total_steps = steps_per_epoch * config.epochs
+    if config.max_steps > 0:
+        total_steps = min(total_steps, config.max_steps)
+    epoch0, step = 0, 0
+    if resume:
+        state = torch.load(ckpt_path, map_location=device, weights_only=True)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        epoch0, step = int(state["epoch"]), int(state["step"])
+        say(f"resumed after epoch {epoch0} (step {step})")
+    # The schedule is rebuilt at the resumed step, so that a resumed run may extend its epochs.
+    sched = torch.optim.lr_scheduler.OneCycleLR(
+        opt,
+        max_lr=config.lr,
+        total_steps=max(total_steps, step + 1, 2),
+        pct_start=0.15,
+        last_epoch=step - 1 if step > 0 else -1,
+    )
+
+    crops_all = torch.from_numpy(train_set.crops.astype(np.float32))[:, None]
+    joints_all = torch.from_numpy(train_set.joints_n)
+    weight_all = torch.from_numpy(train_set.heat_weight)
+    metrics: dict[str, float] = {}
+    started = time.monotonic()
+    model.train()
+    for epoch in range(epoch0, config.epochs):
+        if step >= total_steps:
+            break
+        order = torch.randperm(
+            len(train_set), generator=torch.Generator().manual_seed(config.seed * 1000 + epoch)
+        )
+        sums: dict[str, float] = {}
+        n_batches = 0
+        for b in range(steps_per_epoch):
+            if step >= total_steps:
+                break
+            idx = order[b * config.batch_size : (b + 1) * config.batch_size]
+            x = crops_all[idx].to(device)
+            tgt = targets(
+                x,
+                joints_all[idx].to(device),
+                weight_all[idx].to(device),
+                net_cfg,
+                sigma_px=config.model.sigma_px,
+            )
+            out = model(x)
+            terms = loss_terms(out, tgt, config)
+            opt.zero_grad(set_to_none=True)
+            terms["total"].backward()
+            opt.step()
+            sched.step()
+            step += 1
+            n_batches += 1
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + float(v.detach())
+            if progress:
+                progress(float(step), float(total_steps))
+        metrics = {f"loss_{k}": v / max(n_batches, 1) for k, v in sums.items()}
+        metrics.update(evaluate(model, val_set, config, device))
+        metrics.update({"epoch": epoch + 1, "step": step, "elapsed_s": time.monotonic() - started})
+        with (out_dir / "metrics.jsonl").open("a") as fh:
+            fh.write(json.dumps(metrics) + "\n")
+        torch.save(
+            {
+                "model": model.state_dict(),
+                "optimizer": opt.state_dict(),
+                "epoch": epoch + 1,
+                "step": step,
+            },
+            ckpt_path,
+        )
+        say(
+            f"epoch {epoch + 1}/{config.epochs}: loss {metrics['loss_total']:.5f}, "
+            f"val joint error {metrics['val_joint_error_mm']:.1f} mm"
+        )
+
+    model_path = out_dir / "model.pt"
+    torch.save({k: v.detach().cpu() for k, v in model.state_dict().items()}, model_path)
+    sidecar = {
+        "format": "handctl depth_pose v1",
+        "handctl_version": __version__,
+        "git_revision": revision,
+        "created": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
+        "network": dataclasses.asdict(net_cfg),
+        "parameters": count_parameters(model),
+        "train_config": dataclasses.asdict(config),
+        "training": {
+            "samples": len(train_set),
+            "val_samples": len(val_set),
+            "steps": step,
+            "device": device,
+        },
+        "metrics": metrics,
+    }
+    (out_dir / "model.json").write_text(json.dumps(sidecar, indent=2) + "\n")
+    return TrainResult(out_dir, model_path, int(metrics.get("epoch", epoch0)), step, metrics)

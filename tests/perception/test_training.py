@@ -1,0 +1,112 @@
+"""Training: the tiny preset end to end, outputs, resume, config handling, the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from handctl.cli.main import main
+from handctl.errors import ConfigError
+from handctl.perception.dataset import DataConfig, build_dataset, render_take
+from handctl.perception.training import resolve_config, tiny_config, train
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("train") / "run"
+    train(tiny_config(), out)
+    return out
+
+
+def test_tiny_run_writes_every_output(tiny_run: Path) -> None:
+    for name in ("config.toml", "model.pt", "model.json", "metrics.jsonl", "checkpoint.pt"):
+        assert (tiny_run / name).is_file(), name
+    lines = (tiny_run / "metrics.jsonl").read_text().splitlines()
+    assert len(lines) == 1
+    m = json.loads(lines[0])
+    assert m["step"] == 2 and m["epoch"] == 1
+    assert np.isfinite(m["loss_total"]) and m["loss_total"] > 0
+    assert "val_joint_error_mm" in m
+    side = json.loads((tiny_run / "model.json").read_text())
+    assert side["network"]["input_size"] == 32 and side["training"]["steps"] == 2
+    assert side["handctl_version"] and side["git_revision"]
+    state = torch.load(tiny_run / "model.pt", weights_only=True)
+    assert all(isinstance(v, torch.Tensor) for v in state.values())
+
+
+def test_resolved_config_reloads_to_the_same_config(tiny_run: Path) -> None:
+    text = (tiny_run / "config.toml").read_text()
+    assert text.startswith("# handctl") and "git" in text.splitlines()[0]
+    assert resolve_config("default", tiny_run / "config.toml") == tiny_config()
+
+
+def test_resume_continues_from_the_checkpoint(tiny_run: Path) -> None:
+    cfg = tiny_config()
+    cfg.epochs, cfg.max_steps = 2, 4
+    before = torch.load(tiny_run / "checkpoint.pt", weights_only=True)
+    result = train(cfg, tiny_run, resume=True)
+    assert result.steps_done == 4 and result.epochs_done == 2
+    lines = (tiny_run / "metrics.jsonl").read_text().splitlines()
+    assert [json.loads(x)["epoch"] for x in lines] == [1, 2]
+    after = torch.load(tiny_run / "checkpoint.pt", weights_only=True)
+    assert after["step"] == 4 and before["step"] == 2
+    changed = [not torch.equal(before["model"][k], after["model"][k]) for k in before["model"]]
+    assert any(changed)
+
+
+def test_resume_without_checkpoint_is_a_config_error(tmp_path: Path) -> None:
+    with pytest.raises(ConfigError, match="no checkpoint"):
+        train(tiny_config(), tmp_path / "empty", resume=True)
+
+
+def test_config_errors_name_the_key() -> None:
+    with pytest.raises(ConfigError, match=r"data\.n_takez"):
+        resolve_config("tiny", None, ["data.n_takez=3"])
+    with pytest.raises(ConfigError, match="preset"):
+        resolve_config("huge")
+    assert resolve_config("tiny", None, ["model.width=6"]).model.width == 6
+
+
+def test_renders_are_deterministic_and_labelled(tmp_path: Path) -> None:
+    cfg = DataConfig(n_takes=1, frames_per_take=5, takes_per_chunk=1, take_duration_s=20.0)
+    a = render_take(cfg, 2, 32)
+    b = render_take(cfg, 2, 32)
+    assert a is not None and b is not None and len(a) > 0
+    np.testing.assert_array_equal(a.crops, b.crops)
+    np.testing.assert_array_equal(a.joints_n, b.joints_n)
+    assert set(np.unique(a.heat_weight)) <= {0.0, 0.5, 1.0}
+    # Cached chunks are reused, not rendered again.
+    s1 = build_dataset(cfg, tmp_path, input_size=32)
+    files = sorted(tmp_path.glob("*.npz"))
+    mtime = files[0].stat().st_mtime_ns
+    s2 = build_dataset(cfg, tmp_path, input_size=32)
+    assert files[0].stat().st_mtime_ns == mtime and len(s1) == len(s2)
+
+
+def test_cli_trains_the_tiny_preset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "cli"
+    assert main(["train", "depth", "--preset", "tiny", "--out", str(out), "-q"]) == 0
+    assert (out / "model.pt").is_file()
+    assert (
+        main(
+            [
+                "train",
+                "depth",
+                "--preset",
+                "tiny",
+                "--set",
+                "bogus=1",
+                "--out",
+                str(tmp_path / "x"),
+                "-q",
+            ]
+        )
+        != 0
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("error:") and "bogus" in err[-1]
+    assert main(["train", "glove"]) == 2
