@@ -2,8 +2,11 @@
 
 The hand is the far end of the nearest non-planar depth blob: in a head-mounted view the
 forearm enters from an image edge and the hand ends it, occluders are flat boxes, and the room
-(wall, floor, the user's body) lies farther away. A caller-given position hint (e.g. the fusion's
-prediction) replaces the search. The crop is a square window of ``CROP_SIZE_M`` at the hand's
+(wall, floor, the user's body) lies farther away. When an occluder cuts the arm, two near blobs
+mislead: the forearm stub at the border (too short to hold a forearm and a hand) and the
+occluder's edge face (a thin, narrow strip split from its front face); they are taken only when
+no other blob is hand-like. A caller-given position hint (e.g. the fusion's prediction)
+replaces the search. The crop is a square window of ``CROP_SIZE_M`` at the hand's
 depth, resampled to the network input, with depth normalised to [-1, 1] within
 ``DEPTH_WINDOW_M`` of the centre (denseReg's normalisation; no data and background read +1).
 
@@ -41,6 +44,9 @@ _HAND_RADIUS_M = 0.14  # radius of the mean-shift step that moves from fingertip
 _MEAN_SHIFT_STEPS = 1
 _HINT_RADIUS_M = 0.10  # surface within this distance of a hint is the hand
 _BORDER_SAMPLES = 6  # an arm ending this close to the border enters the view there
+_STUB_REACH_M = 0.22  # a border blob reaching less far holds no forearm and hand
+_STRIP_RMS_M = 0.005  # a free blob thinner than this ...
+_STRIP_WIDTH_M = 0.035  # ... and narrower than this is an occluder's edge face
 
 
 @dataclass(frozen=True)
@@ -195,7 +201,12 @@ def locate_hand(
     jump[1:, :] |= dzy
     jump[:-1, :] |= dzy
     n, labels = cv2.connectedComponents((fg & ~jump).astype(np.uint8), connectivity=4)
-    best: tuple[float, np.ndarray, np.ndarray] | None = None
+    m = _BORDER_SAMPLES
+    border = np.zeros_like(fg)
+    border[:m, :] = border[-m:, :] = border[:, :m] = border[:, -m:] = True
+    # (demoted, nearness, points, seed): the nearest hand-like blob wins, but a forearm stub
+    # or a strip of an occluder's edge only when no other blob is hand-like.
+    best: tuple[bool, float, np.ndarray, np.ndarray] | None = None
     for k in range(1, n):
         mask = labels == k
         zk = z[mask]
@@ -210,21 +221,24 @@ def locate_hand(
         board = area > _BOARD_AREA_M2 and sv[1] > _BOARD_ASPECT * sv[0] and sv[2] < _BOARD_RMS_M
         if sv[2] < _PLANAR_RMS_M or board:
             continue
+        contact = pts[(border & mask)[mask]]
+        if len(contact):
+            # The arm enters at the border: the hand is the blob's far end from the entry.
+            root = contact.mean(axis=0)
+            reach2 = np.sum((pts - root) ** 2, axis=1)
+            seed = pts[np.argmax(reach2)]
+            # Too short for a forearm and a hand: the forearm cut off by an occluder.
+            demoted = float(np.sqrt(reach2.max())) < _STUB_REACH_M
+        else:
+            seed = pts.mean(axis=0)
+            # Thin and narrow: the edge face of an occluder, split from its front face.
+            demoted = bool(sv[2] < _STRIP_RMS_M and sv[1] < _STRIP_WIDTH_M)
         nearness = float(np.percentile(zk, 10))
-        if best is None or nearness < best[0]:
-            m = _BORDER_SAMPLES
-            border = np.zeros_like(mask)
-            border[:m, :] = border[-m:, :] = border[:, :m] = border[:, -m:] = True
-            best = (nearness, pts, pts[(border & mask)[mask]])
+        if best is None or (demoted, nearness) < (best[0], best[1]):
+            best = (demoted, nearness, pts, seed)
     if best is None:
         return None
-    _, pts, contact = best
-    if len(contact):
-        # The arm enters at the border: the hand is the blob's far end from the entry.
-        root = contact.mean(axis=0)
-        seed = pts[np.argmax(np.sum((pts - root) ** 2, axis=1))]
-    else:
-        seed = pts.mean(axis=0)
+    _, _, pts, seed = best
     return _mean_shift(pts, seed)
 
 

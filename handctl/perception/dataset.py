@@ -10,8 +10,8 @@ so the network sees what it will see. This is the one place of the perception pa
 uses simulator truth: the labels.
 
 Samples are generated in chunks of takes, each chunk deterministic from the seed and its index
-and cached as ``chunk_NNN.npz`` under the output folder, so chunks can be built in parallel and
-a rerun reuses them.
+and cached under the output folder in a file named by the config and the takes it holds, so chunks
+can be built in parallel, a rerun reuses them and a larger ``n_takes`` only renders the new takes.
 """
 
 from __future__ import annotations
@@ -164,11 +164,19 @@ def render_take(config: DataConfig, take: int, input_size: int) -> Samples | Non
     return Samples(**{k: np.stack(v) for k, v in out.items()})
 
 
+def _chunk_takes(config: DataConfig, index: int) -> range:
+    first = index * config.takes_per_chunk
+    return range(first, min(first + config.takes_per_chunk, config.n_takes))
+
+
 def _chunk_path(folder: Path, config: DataConfig, index: int, input_size: int) -> Path:
+    # Named by the takes it holds, so that raising n_takes reuses every full chunk and
+    # renders a short last chunk again instead of reusing it short.
+    takes = _chunk_takes(config, index)
     return folder / (
         f"{config.subject_prefix}_s{config.seed}_n{config.frames_per_take}"
         f"_r{config.random_pose_fraction:g}_j{config.jitter_m:g}_i{input_size}"
-        f"_d{config.take_duration_s:g}_chunk{index:03d}of{config.takes_per_chunk}.npz"
+        f"_d{config.take_duration_s:g}_takes{takes.start:04d}-{takes.stop - 1:04d}.npz"
     )
 
 
@@ -177,8 +185,7 @@ def build_chunk(config: DataConfig, index: int, folder: Path, input_size: int) -
     path = _chunk_path(folder, config, index, input_size)
     if path.is_file():
         return path
-    first = index * config.takes_per_chunk
-    takes = range(first, min(first + config.takes_per_chunk, config.n_takes))
+    takes = _chunk_takes(config, index)
     parts = [s for s in (render_take(config, t, input_size) for t in takes) if s is not None]
     folder.mkdir(parents=True, exist_ok=True)
     Samples.concat(parts).save(path)

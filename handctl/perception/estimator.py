@@ -86,7 +86,8 @@ class DepthPoseEstimator:
         self.device = device
         self.metadata = dict(metadata or {})
         #: Exponent applied to the clamped 2-D heatmaps before the confidence (sidecar key
-        #: ``heatmap_power``; 1: the heatmaps as the network gives them).
+        #: ``heatmap_power``, written by training from ``model.heatmap_power``; 1 when absent:
+        #: the heatmaps as the network gives them).
         self.heatmap_power = float(self.metadata.get("heatmap_power", 1.0))
 
     @classmethod

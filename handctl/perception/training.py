@@ -9,21 +9,33 @@
 - ``metrics.jsonl``: one line per epoch: loss and the validation joint error in mm;
 - ``model.pt`` (state dict) and ``model.json`` (sidecar: config, provenance, metrics).
 
-The shipped default weights (``handctl/perception/weights/depth_pose.pt`` and ``.json``) are
-``model.pt`` and ``model.json`` of the run::
+``model.json`` carries everything the estimator reads (``network``, and ``heatmap_power`` from
+``model.heatmap_power``: the exponent on the clamped 2-D heatmaps handed to the confidence; a
+weakly trained network's ripples need 2.0 or nearly every clear frame reads as ambiguous, the
+shipped one's heatmaps are clean enough for 1.0, which ranks errors better), so shipping a run
+is a plain copy::
+
+    cp RUN/model.pt handctl/perception/weights/depth_pose.pt
+    cp RUN/model.json handctl/perception/weights/depth_pose.json
+
+The shipped default weights are ``model.pt``/``model.json`` of the last of three runs, each
+starting from the one before (``init_weights``) on more renders (a larger ``data.n_takes``
+reuses the cached takes and renders only new subjects) with a lower peak rate::
 
     handctl train depth --out runs/depth/default --epochs 5 --set workers=2 --set threads=1
+    mkdir -p runs/depth/v2/data && cp -l runs/depth/default/data/*.npz runs/depth/v2/data/
+    handctl train depth --out runs/depth/v2 --epochs 5 --set workers=2 --set threads=1 \
+        --set lr=1e-3 --set data.n_takes=384 --set init_weights=runs/depth/default/model.pt
+    mkdir -p runs/depth/v3/data && cp -l runs/depth/v2/data/*.npz runs/depth/v3/data/
+    handctl train depth --out runs/depth/v3 --epochs 4 --set workers=2 --set threads=1 \
+        --set lr=5e-4 --set data.n_takes=480 --set init_weights=runs/depth/v2/model.pt
 
-on a 2-core CPU shared with other work (about 6 min of rendering, 14,147 training samples
-from 200 subjects, then about 12 min of training, 1,110 steps), copied with::
-
-    cp runs/depth/default/model.pt handctl/perception/weights/depth_pose.pt
-    cp runs/depth/default/model.json handctl/perception/weights/depth_pose.json
-
-and ``"heatmap_power": 2.0`` added to the sidecar: the estimator hands the confidence the
-clamped heatmaps squared, chosen on held-out renders so that the ambiguity rules pass clear
-frames (with 1.0 nearly every clear frame reads as ambiguous); the held-out figures measured
-then are stored under ``held_out`` in the sidecar.
+on a 2-core CPU (200 takes, 14,147 samples, 1,110 steps, about 6 + 12 min of rendering and
+training; then 384 takes, 27,112 samples, 2,120 steps, 4 + 20 min; then 480 takes, 33,849
+samples, 2,116 steps, 3 + 20 min). Copying the cached renders saves rendering them again.
+Takes 0-383 were rendered with the hand locator of git 942eb07, before crop.py's forearm-stub
+and occluder-edge rules, takes 384-479 with those rules; a fresh run renders every take with
+the current locator, so its crops, and hence its weights, differ slightly.
 
 The ``tiny`` preset (``--preset tiny``) renders a few frames and trains two steps, for tests.
 """
@@ -57,6 +69,10 @@ class ModelConfig:
     radius: float = doc_field(0.5, "3-D heatmap and vote radius, crop units (1 = 125 mm)")
     top_k: int = doc_field(24, "pixels voting for each joint")
     sigma_px: float = doc_field(1.5, "2-D heatmap target standard deviation, output px")
+    heatmap_power: float = doc_field(
+        1.0,
+        "exponent on the clamped 2-D heatmaps handed to the confidence (sidecar heatmap_power)",
+    )
 
     def network(self) -> NetworkConfig:
         """The network configuration."""
@@ -88,6 +104,9 @@ class TrainConfig:
         0, "torch CPU threads (0: torch's default; 1 is faster on a busy 2-core machine)"
     )
     seed: int = doc_field(0, "seed of the initialisation and the batch order")
+    init_weights: str = doc_field(
+        "", "state dict (model.pt) to start from instead of a random initialisation ('': none)"
+    )
     model: ModelConfig = doc_field(ModelConfig(), "network")
     data: DataConfig = doc_field(DataConfig(), "training renders")
     val: DataConfig = doc_field(
@@ -158,6 +177,17 @@ def git_revision() -> str:
         return out.stdout.strip() or "unknown"
     except (OSError, subprocess.SubprocessError):
         return "unknown"
+
+
+def _initial_state(path: Path, device: str) -> dict[str, Any]:
+    import torch
+
+    if not path.is_file():
+        raise ConfigError(f"init_weights: no state dict at {path}")
+    try:
+        return torch.load(path, map_location=device, weights_only=True)
+    except (RuntimeError, OSError, ValueError) as exc:
+        raise ConfigError(f"init_weights: cannot read {path} ({exc})") from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -307,6 +337,13 @@ def train(
     torch.manual_seed(config.seed)
     net_cfg = config.model.network()
     model = build_network(net_cfg).to(device)
+    if config.init_weights and not resume:
+        try:
+            model.load_state_dict(_initial_state(Path(config.init_weights), device))
+        except RuntimeError as exc:
+            first = str(exc).splitlines()[0]
+            raise ConfigError(f"init_weights {config.init_weights}: {first}") from None
+        say(f"initialised from {config.init_weights}")
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     steps_per_epoch = -(-len(train_set) // config.batch_size)
     total_steps = steps_per_epoch * config.epochs
@@ -402,6 +439,7 @@ def train(
             "device": device,
         },
         "metrics": metrics,
+        "heatmap_power": config.model.heatmap_power,
     }
     (out_dir / "model.json").write_text(json.dumps(sidecar, indent=2) + "\n")
     return TrainResult(out_dir, model_path, int(metrics.get("epoch", epoch0)), step, metrics)

@@ -108,6 +108,38 @@ def test_a_nearer_flat_occluder_is_not_taken_for_the_hand() -> None:
     assert np.linalg.norm(centre - [0.01, -0.02, 0.50]) < 0.08
 
 
+def _stub_scene(with_hand: bool) -> Scene:
+    # A forearm stub entering from the bottom edge, cut short (by an occluder in a real take),
+    # near the camera; optionally a fist-sized hand farther away, clear of the border.
+    a = [[0.10, 0.22, 0.25]]
+    b = [[0.06, 0.08, 0.25]]
+    r = [0.035]
+    if with_hand:
+        a.append([-0.08, 0.0, 0.45])
+        b.append([-0.08, -0.06, 0.45])
+        r.append(0.04)
+    return Scene(
+        capsules_a=np.array(a),
+        capsules_b=np.array(b),
+        capsule_radii=np.array(r),
+        capsule_labels=np.array([int(Surface.HAND)] * len(r)),
+        boxes=[],
+        planes=np.array([[0.0, 0.0, -1.0, -2.0]]),
+    )
+
+
+def test_a_nearer_forearm_stub_at_the_border_is_not_the_hand() -> None:
+    intr = realsense_d435_depth()
+    depth = render_depth(_stub_scene(True), intr, np.random.default_rng(0)).depth_mm
+    centre = locate_hand(depth, intr)
+    assert centre is not None
+    assert np.linalg.norm(centre - [-0.08, -0.03, 0.45]) < 0.06
+    # With nothing else in view the stub is still the best guess (the hand entering the view).
+    depth = render_depth(_stub_scene(False), intr, np.random.default_rng(0)).depth_mm
+    centre = locate_hand(depth, intr)
+    assert centre is not None and abs(centre[2] - 0.25) < 0.05
+
+
 def test_hint_selects_the_surface_near_it(free_frames: list) -> None:
     depth, joints, _, intr = free_frames[5]
     centre = locate_hand(depth, intr, hint_Sc=joints.mean(axis=0) + np.array([0.02, 0.0, 0.0]))

@@ -89,6 +89,9 @@ def test_shipped_weights_load_with_provenance() -> None:
     est = DepthPoseEstimator.load()
     meta = est.metadata
     assert meta["handctl_version"] and meta["git_revision"] and meta["metrics"]
+    # Everything the estimator reads comes from the training config (shipping is a copy).
+    power = meta["train_config"]["model"]["heatmap_power"]
+    assert est.heatmap_power == meta["heatmap_power"] == power
     assert DEFAULT_WEIGHTS.stat().st_size < 4 * 2**20
 
 
@@ -120,6 +123,6 @@ def test_shipped_weights_accuracy_on_a_held_out_subject() -> None:
             else:
                 errs.append(np.inf)
     assert len(errs) > 40
-    # The issue asks for 15 mm; the shipped weights measure about 23 mm (see the sidecar), so
-    # this guards against regressions rather than certifying the target.
-    assert np.mean(np.minimum(errs, 300.0)) < 26.0
+    # The issue asks for 15 mm; the shipped weights measure 12.0 mm here (the previous ones
+    # 16.7 mm with the same crop), so this also guards against regressions.
+    assert np.mean(np.minimum(errs, 300.0)) < 15.0

@@ -33,6 +33,8 @@ def test_tiny_run_writes_every_output(tiny_run: Path) -> None:
     assert "val_joint_error_mm" in m
     side = json.loads((tiny_run / "model.json").read_text())
     assert side["network"]["input_size"] == 32 and side["training"]["steps"] == 2
+    # The estimator's setting comes from the training config, so shipping is a plain copy.
+    assert side["heatmap_power"] == tiny_config().model.heatmap_power
     assert side["handctl_version"] and side["git_revision"]
     state = torch.load(tiny_run / "model.pt", weights_only=True)
     assert all(isinstance(v, torch.Tensor) for v in state.values())
@@ -56,6 +58,20 @@ def test_resume_continues_from_the_checkpoint(tiny_run: Path) -> None:
     assert after["step"] == 4 and before["step"] == 2
     changed = [not torch.equal(before["model"][k], after["model"][k]) for k in before["model"]]
     assert any(changed)
+
+
+def test_init_weights_start_from_a_given_model(tiny_run: Path, tmp_path: Path) -> None:
+    cfg = tiny_config()
+    cfg.init_weights, cfg.lr = str(tiny_run / "model.pt"), 0.0
+    train(cfg, tmp_path / "init")
+    start = torch.load(tiny_run / "model.pt", weights_only=True)
+    end = torch.load(tmp_path / "init" / "model.pt", weights_only=True)
+    # lr 0: the weights stay those loaded (batch-norm statistics still move).
+    weights = [k for k in start if "running" not in k and "num_batches" not in k]
+    assert weights and all(torch.equal(start[k], end[k]) for k in weights)
+    cfg.init_weights = str(tmp_path / "missing.pt")
+    with pytest.raises(ConfigError, match="init_weights"):
+        train(cfg, tmp_path / "bad")
 
 
 def test_resume_without_checkpoint_is_a_config_error(tmp_path: Path) -> None:
@@ -85,6 +101,16 @@ def test_renders_are_deterministic_and_labelled(tmp_path: Path) -> None:
     mtime = files[0].stat().st_mtime_ns
     s2 = build_dataset(cfg, tmp_path, input_size=32)
     assert files[0].stat().st_mtime_ns == mtime and len(s1) == len(s2)
+
+
+def test_more_takes_reuse_full_chunks_and_render_a_short_last_one_again() -> None:
+    from handctl.perception.dataset import _chunk_path
+
+    small, large = DataConfig(n_takes=13), DataConfig(n_takes=30)
+    folder = Path("cache")
+    assert _chunk_path(folder, small, 0, 64) == _chunk_path(folder, large, 0, 64)
+    assert _chunk_path(folder, small, 1, 64) != _chunk_path(folder, large, 1, 64)
+    assert _chunk_path(folder, large, 2, 64).name.endswith("takes0024-0029.npz")
 
 
 def test_cli_trains_the_tiny_preset(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
