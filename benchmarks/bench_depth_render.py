@@ -24,7 +24,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from handctl.sim.camera_model import CameraIntrinsics, realsense_d435_depth
+from handctl.geometry.camera import CameraIntrinsics, realsense_d435_depth
 from handctl.sim.depth_render import Box, DepthNoise, Scene, Surface, render_depth
 
 FRAME_BUDGET_MS = 1000.0 / 30.0

@@ -18,10 +18,10 @@ import numpy as np
 
 from handctl.errors import HandctlError, SessionFormatError
 from handctl.evaluation.perception import NO_TRUTH, PerceptionRecords
+from handctl.geometry.camera import CameraIntrinsics
 from handctl.session.reader import SessionReader
 from handctl.session.samples import CameraInfoSample, DepthImage, HandJointsSample
 from handctl.session.topics import DEPTH_IMAGE, DEPTH_INFO, TRUTH_HAND_JOINTS
-from handctl.sim.camera_model import CameraIntrinsics
 
 __all__ = [
     "PoseEstimator",

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from handctl.errors import ShapeError
-from handctl.sim.camera_model import CameraIntrinsics
+from handctl.geometry.camera import CameraIntrinsics
 
 #: Side of the metric crop window, m.
 CROP_SIZE_M = 0.25

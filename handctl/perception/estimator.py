@@ -17,9 +17,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from handctl.errors import ConfigError, ShapeError
+from handctl.geometry.camera import CameraIntrinsics
 from handctl.perception.crop import HandCrop, check_frame, crop_hand
 from handctl.perception.network import N_JOINTS, NetworkConfig
-from handctl.sim.camera_model import CameraIntrinsics
 
 if TYPE_CHECKING:
     import torch

@@ -248,9 +248,9 @@ def evaluate(model: Any, samples: Samples, config: TrainConfig, device: str) -> 
     """Validation metrics: mean joint error in mm over frames VISIBLE or PARTIAL."""
     import torch
 
+    from handctl.geometry.camera import realsense_d435_depth
     from handctl.perception.network import aggregate
     from handctl.session.samples import ViewState
-    from handctl.sim.camera_model import realsense_d435_depth
 
     net_cfg = config.model.network()
     model.eval()

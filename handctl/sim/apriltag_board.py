@@ -35,7 +35,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from handctl.errors import ConfigError, ShapeError
-from handctl.sim.camera_model import CameraIntrinsics
+from handctl.geometry.camera import CameraIntrinsics
 
 if TYPE_CHECKING:
     import cv2

@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from handctl.errors import ConfigError, ShapeError
-from handctl.sim.camera_model import CameraIntrinsics
+from handctl.geometry.camera import CameraIntrinsics
 
 _NEAR_EPS_M = 1e-4
 """Primitives reaching closer than this to the camera plane are rasterised over the whole image."""
@@ -783,7 +783,7 @@ def render_depth(
     scene : Scene
         Primitives in the camera frame Sc, metres.
     intrinsics : CameraIntrinsics
-        The depth camera (e.g. :func:`handctl.sim.camera_model.realsense_d435_depth`).
+        The depth camera (e.g. :func:`handctl.geometry.camera.realsense_d435_depth`).
     rng : numpy.random.Generator
         Source of all per-frame randomness; the same generator state gives the same frame.
     noise : DepthNoise

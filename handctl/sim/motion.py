@@ -41,7 +41,7 @@ from handctl.geometry.rotations import rotation_x, rotation_z
 
 if TYPE_CHECKING:
     from handctl.body.hand import HandShape
-    from handctl.sim.camera_model import CameraIntrinsics
+    from handctl.geometry.camera import CameraIntrinsics
     from handctl.sim.subject import Subject
 
 FloatArray = NDArray[np.float64]

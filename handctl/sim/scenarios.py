@@ -65,8 +65,8 @@ from handctl.sim.motion import (
 )
 
 if TYPE_CHECKING:
+    from handctl.geometry.camera import CameraIntrinsics
     from handctl.sim.apriltag_board import AprilTagBoard
-    from handctl.sim.camera_model import CameraIntrinsics
     from handctl.sim.subject import Subject
 
 FloatArray = NDArray[np.float64]
@@ -1075,7 +1075,7 @@ def make_motion(
     if not (np.isfinite(duration_s) and duration_s > 0):
         raise ConfigError(f"duration_s must be positive, got {duration_s}")
     if intrinsics is None:
-        from handctl.sim.camera_model import realsense_d435_depth
+        from handctl.geometry.camera import realsense_d435_depth
 
         intrinsics = realsense_d435_depth()
     rng = np.random.default_rng(_scenario_seed(scenario, subject, seed))

@@ -31,6 +31,7 @@ from handctl.body.hand import (
 from handctl.body.skeleton import skeleton_points_G
 from handctl.config.rig import SimConfig
 from handctl.errors import ConfigError
+from handctl.geometry.camera import CameraIntrinsics, realsense_d435_depth
 from handctl.geometry.quaternions import quaternion_from_matrix
 from handctl.session.samples import (
     CameraInfoSample,
@@ -45,7 +46,6 @@ from handctl.session.samples import (
     TextSample,
     ViewState,
 )
-from handctl.sim.camera_model import CameraIntrinsics, realsense_d435_depth
 from handctl.sim.depth_render import Box, Scene, Surface, render_depth
 from handctl.sim.motion import MotionState, Phase
 

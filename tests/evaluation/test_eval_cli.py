@@ -17,10 +17,10 @@ import pytest
 
 from handctl.cli.main import main
 from handctl.config.loader import load_toml
+from handctl.geometry.camera import CameraIntrinsics
 from handctl.session.reader import SessionReader
 from handctl.session.topics import DEPTH_IMAGE, DEPTH_INFO, IMU_HEAD, TRUTH_HAND_JOINTS
 from handctl.session.writer import SessionWriter
-from handctl.sim.camera_model import CameraIntrinsics
 
 N_JOINTS = 23
 HEATMAP = 32

@@ -12,9 +12,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from handctl.geometry.camera import realsense_d435_depth
 from handctl.session.reader import SessionReader
 from handctl.session.topics import DEPTH_IMAGE, TRUTH_HAND_JOINTS, TRUTH_PHASE
-from handctl.sim.camera_model import realsense_d435_depth
 
 
 def frames_by_phase(path: Path) -> dict[str, list[tuple[np.ndarray, np.ndarray]]]:

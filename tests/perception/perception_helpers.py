@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from handctl.sim.camera_model import CameraIntrinsics
+from handctl.geometry.camera import CameraIntrinsics
 
 DATA = Path(__file__).resolve().parents[2] / ".." / "shared" / "data"
 NYU_DIR = DATA / "nyu"

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from handctl.errors import ShapeError
+from handctl.geometry.camera import realsense_d435_depth
 from handctl.perception.crop import (
     CROP_SIZE_M,
     DEPTH_WINDOW_M,
@@ -15,7 +16,6 @@ from handctl.perception.crop import (
     locate_hand,
 )
 from handctl.session.samples import ViewState
-from handctl.sim.camera_model import realsense_d435_depth
 from handctl.sim.depth_render import Box, Scene, Surface, render_depth
 
 from perception_helpers import NYU_DIR, NYU_INTRINSICS, nyu_frame, sim_frames

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from handctl.errors import ConfigError, ShapeError
+from handctl.geometry.camera import CameraIntrinsics, realsense_d435_depth
 from handctl.perception.estimator import DEFAULT_WEIGHTS, DepthPose, DepthPoseEstimator
 from handctl.session.samples import ViewState
-from handctl.sim.camera_model import CameraIntrinsics, realsense_d435_depth
 
 from perception_helpers import NYU_DIR, NYU_INTRINSICS, nyu_frame, sim_frames, write_tiny_weights
 

@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from handctl.errors import ConfigError, ShapeError
+from handctl.geometry.camera import CameraIntrinsics, realsense_d435_depth
 from handctl.sim.apriltag_board import (
     TAG_CELLS,
     AprilTagBoard,
@@ -27,7 +28,6 @@ from handctl.sim.apriltag_board import (
     default_board,
     render_board_view,
 )
-from handctl.sim.camera_model import CameraIntrinsics, realsense_d435_depth
 
 cv2 = pytest.importorskip("cv2")
 

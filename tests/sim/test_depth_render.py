@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from handctl.errors import ConfigError, ShapeError
-from handctl.sim.camera_model import realsense_d435_depth
+from handctl.geometry.camera import realsense_d435_depth
 from handctl.sim.depth_render import (
     Box,
     DepthNoise,

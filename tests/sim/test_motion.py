@@ -11,9 +11,9 @@ import pytest
 
 from handctl.body.hand import ANGLE_INDEX, ANGLE_LIMITS
 from handctl.errors import ConfigError, ShapeError
+from handctl.geometry.camera import realsense_d435_depth
 from handctl.geometry.quaternions import matrix_from_quaternion, quaternion_from_rotvec
 from handctl.geometry.rotations import rotation_angle
-from handctl.sim.camera_model import realsense_d435_depth
 from handctl.sim.motion import (
     CHANNEL_NAMES,
     Crossfade,

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from handctl.errors import ShapeError
-from handctl.sim.camera_model import CameraIntrinsics, realsense_d435_depth
+from handctl.geometry.camera import CameraIntrinsics, realsense_d435_depth
 
 INTR = CameraIntrinsics(width=64, height=48, fx=50.0, fy=55.0, cx=31.0, cy=24.5)
 

@@ -1,4 +1,4 @@
-"""Pinhole intrinsics of the simulated head-mounted depth/colour camera.
+"""Pinhole camera intrinsics (the head-mounted depth/colour camera, real or simulated).
 
 The camera frame ``Sc`` is x right, y down, z along the optical axis. Pixel coordinates follow
 OpenCV: the centre of pixel ``(row v, column u)`` sits at the integer coordinate ``(u, v)``, so the
