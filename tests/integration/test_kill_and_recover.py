@@ -15,10 +15,8 @@ from handctl.cli.main import main
 from handctl.session.reader import SessionReader
 
 
-def test_sigkill_loses_at_most_about_a_second(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    take = tmp_path / "killed.mcap"
+def start_realtime_take(take: Path, scenario: str, min_bytes: int) -> subprocess.Popen[str]:
+    """Start ``handctl record --realtime`` and return once ``min_bytes`` are on disk."""
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -28,7 +26,7 @@ def test_sigkill_loses_at_most_about_a_second(
             "--quiet",
             "--realtime",
             "--scenario",
-            "free",
+            scenario,
             "--duration",
             "60",
             "--set",
@@ -38,13 +36,22 @@ def test_sigkill_loses_at_most_about_a_second(
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
+        text=True,
     )
+    deadline = time.monotonic() + 60
+    while (not take.exists() or take.stat().st_size < min_bytes) and time.monotonic() < deadline:
+        if proc.poll() is not None:
+            raise AssertionError(proc.stderr.read() if proc.stderr else "recorder exited")
+        time.sleep(0.1)
+    return proc
+
+
+def test_sigkill_loses_at_most_about_a_second(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    take = tmp_path / "killed.mcap"
+    proc = start_realtime_take(take, "free", 200_000)
     try:
-        # Wait until the take has really started (some data on disk), then record a while.
-        deadline = time.monotonic() + 60
-        while (not take.exists() or take.stat().st_size < 200_000) and time.monotonic() < deadline:
-            assert proc.poll() is None, proc.stderr.read().decode() if proc.stderr else ""
-            time.sleep(0.1)
         time.sleep(3.0)
         killed_at_ns = time.time_ns()
         os.kill(proc.pid, signal.SIGKILL)
@@ -76,32 +83,8 @@ def test_sigkill_loses_at_most_about_a_second(
 
 def test_sigterm_ends_the_take_with_a_complete_file(tmp_path: Path) -> None:
     take = tmp_path / "stopped.mcap"
-    proc = subprocess.Popen(
-        [
-            sys.executable,
-            "-m",
-            "handctl.cli.main",
-            "record",
-            "--quiet",
-            "--realtime",
-            "--scenario",
-            "npose",
-            "--duration",
-            "60",
-            "--set",
-            "sim.icvl_dir=''",
-            "--out",
-            str(take),
-        ],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    proc = start_realtime_take(take, "npose", 100_000)
     try:
-        deadline = time.monotonic() + 60
-        while (not take.exists() or take.stat().st_size < 100_000) and time.monotonic() < deadline:
-            assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
-            time.sleep(0.1)
         time.sleep(1.0)
         proc.send_signal(signal.SIGTERM)
         _, err = proc.communicate(timeout=30)
