@@ -19,6 +19,7 @@ import numpy as np
 from handctl.errors import HandctlError, SessionFormatError
 from handctl.evaluation.perception import NO_TRUTH, PerceptionRecords
 from handctl.geometry.camera import CameraIntrinsics
+from handctl.perception.track import intrinsics_from_info, iter_depth_frames, select_frames
 from handctl.session.reader import SessionReader
 from handctl.session.samples import CameraInfoSample, DepthImage, HandJointsSample
 from handctl.session.topics import DEPTH_IMAGE, DEPTH_INFO, TRUTH_HAND_JOINTS
@@ -75,66 +76,6 @@ class ReplayResult:
     total_frames: int
     intrinsics: CameraIntrinsics
     wall_s: float
-
-
-def intrinsics_from_info(info: CameraInfoSample) -> CameraIntrinsics:
-    """Pinhole intrinsics of a ``camera_info`` sample (distortion is not modelled: a rectified
-    depth stream, as the RealSense D435 reports, has none).
-
-    Raises
-    ------
-    SessionFormatError
-        The camera matrix is not a valid pinhole matrix.
-    """
-    K = info.K
-    try:
-        return CameraIntrinsics(
-            width=int(info.width),
-            height=int(info.height),
-            fx=float(K[0, 0]),
-            fy=float(K[1, 1]),
-            cx=float(K[0, 2]),
-            cy=float(K[1, 2]),
-        )
-    except HandctlError as exc:
-        raise SessionFormatError(f"invalid camera_info: {exc}") from None
-
-
-def select_frames(total: int, *, frames: int | None = None, every: int | None = None) -> np.ndarray:
-    """Indices of the depth frames to replay.
-
-    Parameters
-    ----------
-    total : int
-        Depth frames in the session.
-    frames : int, optional
-        Replay this many frames, spread evenly over the take (first and last included).
-    every : int, optional
-        Replay every ``every``-th frame, starting with the first.
-
-    Returns
-    -------
-    np.ndarray, shape (N,), int64
-        Sorted, unique indices (all frames when neither option is given).
-
-    Raises
-    ------
-    HandctlError
-        Both options given, or one that is not positive.
-    """
-    if frames is not None and every is not None:
-        raise HandctlError("give --frames or --every, not both")
-    if frames is not None:
-        if frames <= 0:
-            raise HandctlError(f"--frames must be positive, got {frames}")
-        if frames >= total:
-            return np.arange(total, dtype=np.int64)
-        return np.unique(np.round(np.linspace(0, total - 1, frames)).astype(np.int64))
-    if every is not None:
-        if every <= 0:
-            raise HandctlError(f"--every must be positive, got {every}")
-        return np.arange(0, total, every, dtype=np.int64)
-    return np.arange(total, dtype=np.int64)
 
 
 def _open_depth_session(path: Path) -> tuple[SessionReader, int, int, int, bool]:
@@ -197,8 +138,8 @@ def replay_perception(
     path = Path(session)
     t_wall = time.perf_counter()
     reader, total, t_first, t_last, has_truth = _open_depth_session(path)
+    reader.close()
     chosen = select_frames(total, frames=frames, every=every)
-    wanted = set(chosen.tolist())
     span_s = (t_last - t_first) / 1e9
     log_times: list[int] = []
     found: list[bool] = []
@@ -206,68 +147,34 @@ def replay_perception(
     ambiguous: list[bool] = []
     joints: list[np.ndarray] = []
     elapsed: list[float] = []
-    truth_t: list[int] = []
-    truth_p: list[np.ndarray] = []
-    truth_v: list[int] = []
-    info: CameraInfoSample | None = None
     intr: CameraIntrinsics | None = None
-    pending: tuple[int, DepthImage] | None = None
-
-    def run(t_ns: int, image: DepthImage) -> None:
-        nonlocal intr
-        if info is None:
-            raise SessionFormatError(f"{path.name}: depth frame at {t_ns} ns has no camera_info")
-        if (
-            intr is None
-            or (intr.width, intr.height) != (info.width, info.height)
-            or not np.array_equal(intr.K, info.K)
-        ):
-            intr = intrinsics_from_info(info)
+    for frame in iter_depth_frames(path, chosen):
+        intr = frame.intrinsics
         t0 = time.perf_counter()
         try:
-            pose = estimator.estimate(image.depth_mm, intr, None)
+            pose = estimator.estimate(frame.depth_mm, intr, None)
         except HandctlError as exc:
-            raise SessionFormatError(f"{path.name}, depth frame at {t_ns} ns: {exc}") from None
+            raise SessionFormatError(
+                f"{path.name}, depth frame at {frame.log_time_ns} ns: {exc}"
+            ) from None
         elapsed.append(time.perf_counter() - t0)
-        log_times.append(t_ns)
+        log_times.append(frame.log_time_ns)
         found.append(bool(pose.found))
         alpha.append(np.asarray(pose.alpha, dtype=np.float64))
         ambiguous.append(bool(pose.ambiguity.hand_ambiguous))
         joints.append(np.asarray(pose.joints_Sc, dtype=np.float64))
         if progress is not None:
-            progress((t_ns - t_first) / 1e9, span_s)
-
-    topics = [DEPTH_IMAGE, DEPTH_INFO] + ([TRUTH_HAND_JOINTS] if has_truth else [])
-    index = -1
-    try:
-        # A writer may log the intrinsics just after the first image: start with the first ones.
-        first_info = next(iter(reader.samples_of(DEPTH_INFO)), None)
-        if first_info is not None and isinstance(first_info.value, CameraInfoSample):
-            info = first_info.value
-        for sample in reader.samples(topics):
-            # camera_info shares its image's log time but may follow it in the file: run a
-            # frame once the log time moves on, with the newest intrinsics seen by then.
-            if pending is not None and sample.log_time_ns != pending[0]:
-                run(*pending)
-                pending = None
-            value = sample.value
-            if sample.topic == DEPTH_INFO and isinstance(value, CameraInfoSample):
-                info = value
-            elif sample.topic == TRUTH_HAND_JOINTS and isinstance(value, HandJointsSample):
-                truth_t.append(sample.log_time_ns)
-                truth_p.append(np.asarray(value.positions, dtype=np.float64))
-                truth_v.append(int(value.view_state))
-            elif sample.topic == DEPTH_IMAGE and isinstance(value, DepthImage):
-                if pending is not None:
-                    run(*pending)
-                    pending = None
-                index += 1
-                if index in wanted:
-                    pending = (sample.log_time_ns, value)
-        if pending is not None:
-            run(*pending)
-    finally:
-        reader.close()
+            progress((frame.log_time_ns - t_first) / 1e9, span_s)
+    truth_t: list[int] = []
+    truth_p: list[np.ndarray] = []
+    truth_v: list[int] = []
+    if has_truth:
+        with SessionReader(path) as reader:
+            for sample in reader.samples_of(TRUTH_HAND_JOINTS):
+                if isinstance(sample.value, HandJointsSample):
+                    truth_t.append(sample.log_time_ns)
+                    truth_p.append(np.asarray(sample.value.positions, dtype=np.float64))
+                    truth_v.append(int(sample.value.view_state))
     if progress is not None:
         progress(span_s, span_s)
     assert intr is not None  # at least one frame ran: total > 0 and select_frames is non-empty

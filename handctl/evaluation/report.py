@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import subprocess
 import tempfile
 from collections.abc import Mapping
 from pathlib import Path
@@ -21,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from handctl.errors import HandctlError
+from handctl.provenance import atomic_write_text, git_revision
 
 __all__ = [
     "METRICS_FILE",
@@ -103,20 +102,6 @@ def read_metrics(out_dir: str | Path) -> dict[str, Any]:
     return data
 
 
-def _atomic_write(path: Path, text: str) -> None:
-    try:
-        fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as f:
-                f.write(text)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
-    except OSError as exc:
-        raise HandctlError(f"cannot write {path}: {exc.strerror or exc}") from None
-
-
 def update_metrics(
     out_dir: str | Path, sections: Mapping[str, Mapping[str, Any]], meta: Mapping[str, Any]
 ) -> dict[str, Any]:
@@ -162,25 +147,8 @@ def update_metrics(
     ordered = {k: report[k] for k in ("meta", *SECTIONS) if k in report}
     ordered.update({k: v for k, v in report.items() if k not in ordered})
     text = json.dumps(ordered, indent=2, allow_nan=False) + "\n"
-    _atomic_write(Path(out_dir) / METRICS_FILE, text)
+    atomic_write_text(Path(out_dir) / METRICS_FILE, text)
     return ordered
-
-
-def git_revision() -> str | None:
-    """The git revision of the handctl source tree (with ``-dirty`` when it has local changes),
-    or None outside a git checkout."""
-    root = Path(__file__).resolve().parents[2]
-    try:
-        rev = subprocess.run(
-            ["git", "-C", str(root), "describe", "--always", "--dirty", "--abbrev=40"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-            check=False,
-        )
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return (rev.stdout.strip() or None) if rev.returncode == 0 else None
 
 
 def write_config(out_dir: str | Path, config: Any, header: str) -> Path:
@@ -196,5 +164,5 @@ def write_config(out_dir: str | Path, config: Any, header: str) -> Path:
     from handctl.config import dump_toml
 
     path = Path(out_dir) / "config.toml"
-    _atomic_write(path, dump_toml(config, header=header))
+    atomic_write_text(path, dump_toml(config, header=header))
     return path

@@ -17,11 +17,14 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from handctl.config.fields import doc_field
 from handctl.errors import ConfigError
 from handctl.evaluation.replay import PoseEstimator
+
+if TYPE_CHECKING:
+    from handctl.calibration.profile import CalibrationProfile
 
 __all__ = [
     "EvalConfig",
@@ -144,6 +147,7 @@ class PreparedEval:
     session: Path
     out: Path
     estimator: PoseEstimator
+    profile: CalibrationProfile | None = None
 
     def run(self, progress: Callable[[float, float], None] | None = None) -> EvalResult:
         """Replay, score and write the report (see :func:`run_eval`)."""
@@ -177,7 +181,12 @@ def prepare_eval(config: EvalConfig, *, estimator: PoseEstimator | None = None) 
             if not torch.cuda.is_available():
                 raise ConfigError(f"--device {config.device}: torch sees no CUDA device")
         estimator = load_estimator(config.model, config.device)
-    return PreparedEval(config, session, out, estimator)
+    profile = None
+    if config.subject is not None:
+        from handctl.calibration.profile import CalibrationProfile
+
+        profile = CalibrationProfile.for_subject(config.subject, missing_ok=True)
+    return PreparedEval(config, session, out, estimator, profile)
 
 
 def run_eval(
@@ -245,7 +254,12 @@ def _run(job: PreparedEval, progress: Callable[[float, float], None] | None) -> 
         "git_revision": revision,
         "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
     }
-    metrics = update_metrics(out, {"perception": section}, meta)
+    sections: dict[str, Any] = {"perception": section}
+    if job.profile is not None:
+        from handctl.evaluation.calibration import evaluate_calibration
+
+        sections["calibration"] = evaluate_calibration(session, job.profile, plots_dir, out)
+    metrics = update_metrics(out, sections, meta)
     header = (
         "Resolved options of `handctl eval` for this report.\n"
         f"handctl {__version__}, git revision {revision or 'unknown'}."

@@ -45,7 +45,6 @@ from __future__ import annotations
 import dataclasses
 import datetime as dt
 import json
-import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -58,6 +57,7 @@ from handctl.config.fields import doc_field
 from handctl.errors import ConfigError, HandctlError
 from handctl.perception.dataset import DataConfig, Samples, build_dataset
 from handctl.perception.network import NetworkConfig
+from handctl.provenance import git_revision
 
 
 @dataclasses.dataclass
@@ -161,22 +161,6 @@ def _merge(base: dict[str, Any], update: dict[str, Any]) -> None:
             _merge(base[k], v)
         else:
             base[k] = v
-
-
-def git_revision() -> str:
-    """The checkout's git revision ('unknown' outside a git checkout)."""
-    try:
-        out = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"],
-            cwd=Path(__file__).resolve().parent,
-            capture_output=True,
-            text=True,
-            timeout=5,
-            check=True,
-        )
-        return out.stdout.strip() or "unknown"
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
 
 
 def _initial_state(path: Path, device: str) -> dict[str, Any]:
@@ -318,7 +302,7 @@ def train(
         raise ConfigError(f"--resume: no checkpoint in {out_dir}")
     if config.threads > 0:
         torch.set_num_threads(config.threads)
-    revision = git_revision()
+    revision = git_revision() or "unknown"
     (out_dir / "config.toml").write_text(
         dump_toml(config, header=f"handctl {__version__} train depth, git {revision}")
     )
