@@ -1,0 +1,293 @@
+"""Speed and accuracy of the local hand fusion (handctl.fusion.local, paper Sec. 4.3, Table 4).
+
+Speed: ``fuse_local_batch`` over N frames against ``fuse_local`` called frame by frame, in the
+same process on one core (BLAS and OpenMP pools limited to one thread). The frames are the
+subject's hand at random poses with noisy depth joints, random α (a quarter of the frames
+ambiguous) and a noisy glove pose. Target: at most 1 ms per frame.
+
+Accuracy (``--session``): the depth network (``estimate_depth_track``, sensor topics only) on a
+recorded simulated take, a glove stand-in (truth angles shrunk by 35 % towards the take's mean
+pose, plus a per-angle bias of 0.18 rad, slow noise of 0.18 rad and white noise of 0.05 rad:
+about the paper's glove error), and the fusion of the two; all three scored against the take's
+``/truth/hand/angles`` with :func:`handctl.fusion.local.angle_accuracy` (mean absolute error per
+angle, and the Table 4 metric). Depth counts only where it found a hand; glove and merged count
+on every depth frame; ``variants`` repeats the merge with the other choices of
+:class:`~handctl.fusion.local.LocalFusionParams`. ``--plot`` draws the paper's Fig. 8 (mean
+joint angle over time for depth, glove, merged and truth, with the mean α).
+
+Prints one JSON object.
+
+Run: ``python benchmarks/bench_local_fusion.py [--frames N]
+[--session TAKE.mcap --subject NAME [--plot fig8.png] [--seed S]]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from handctl.body.hand import (
+    N_ANGLES,
+    N_JOINTS,
+    HandShape,
+    forward_kinematics,
+    inverse_kinematics,
+    sample_angles,
+)
+from handctl.fusion.local import LocalFusionParams, angle_accuracy, fuse_local, fuse_local_batch
+
+FRAME_BUDGET_MS = 1.0
+GLOVE_SHRINK = 0.35
+GLOVE_BIAS_RAD = 0.18
+GLOVE_SLOW_RAD = 0.18
+GLOVE_WHITE_RAD = 0.05
+GLOVE_CORR_FRAMES = 30.0
+
+
+def _smooth_noise(rng: np.random.Generator, n: int, k: int, corr_frames: float) -> np.ndarray:
+    """(n, k) unit-variance AR(1) noise with a correlation time of ``corr_frames`` frames."""
+    lam = np.exp(-1.0 / corr_frames)
+    e = rng.standard_normal((n, k)) * np.sqrt(1.0 - lam**2)
+    out = np.empty((n, k))
+    out[0] = rng.standard_normal(k)
+    for i in range(1, n):
+        out[i] = lam * out[i - 1] + e[i]
+    return out
+
+
+def glove_stand_in(truth: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """A glove pose with the error structure of a sensor-to-pose model, (N, 21) rad."""
+    n = truth.shape[0]
+    return (
+        truth
+        - GLOVE_SHRINK * (truth - truth.mean(axis=0))
+        + GLOVE_BIAS_RAD * rng.standard_normal(N_ANGLES)
+        + GLOVE_SLOW_RAD * _smooth_noise(rng, n, N_ANGLES, GLOVE_CORR_FRAMES)
+        + GLOVE_WHITE_RAD * rng.standard_normal((n, N_ANGLES))
+    )
+
+
+def _speed_frames(n: int, shape: HandShape, seed: int) -> dict[str, np.ndarray]:
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    truth = sample_angles(rng, n)
+    R = Rotation.random(n, random_state=seed).as_matrix()
+    p = rng.normal(0.0, 0.05, (n, 3)) + np.array([0.0, 0.05, 0.45])
+    joints = forward_kinematics(truth, shape) @ np.swapaxes(R, -1, -2) + p[:, None, :]
+    joints += rng.normal(0.0, 0.004, joints.shape)
+    alpha = rng.uniform(0.0, 1.0, (n, N_JOINTS)) ** 0.3
+    alpha[rng.uniform(size=n) < 0.25] *= 0.2
+    glove = truth + rng.normal(0.0, 0.2, truth.shape)
+    return {"glove": glove, "joints": joints, "alpha": alpha}
+
+
+def speed(n: int, shape: HandShape, seed: int = 0, repeats: int = 5) -> dict[str, Any]:
+    """Median ms per frame of the batch and the frame-by-frame paths; they must agree."""
+    f = _speed_frames(n, shape, seed)
+    batch_s = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fuse_local_batch(f["glove"], shape, joints_Sc=f["joints"], alpha=f["alpha"])
+        batch_s.append(time.perf_counter() - t0)
+    m = min(n, 300)
+    single_s = []
+    for i in range(m):
+        t0 = time.perf_counter()
+        one = fuse_local(f["glove"][i], shape, joints_Sc=f["joints"][i], alpha=f["alpha"][i])
+        single_s.append(time.perf_counter() - t0)
+        if not np.allclose(one.angles, out.angles[i], atol=1e-12):
+            raise AssertionError(f"frame {i}: batch and single-frame fusion disagree")
+    batch_ms = 1e3 * float(np.median(batch_s)) / n
+    single_ms = 1e3 * float(np.median(single_s))
+    return {
+        "frames": n,
+        "batch_ms_per_frame": round(batch_ms, 4),
+        "single_ms_per_frame": round(single_ms, 4),
+        "batch_speedup": round(single_ms / batch_ms, 1),
+        "budget_ms": FRAME_BUDGET_MS,
+        "batch_within_budget": batch_ms <= FRAME_BUDGET_MS,
+        "single_within_budget": single_ms <= FRAME_BUDGET_MS,
+        "glove_only_share": round(float(np.mean(out.hand_mode == "glove_only")), 3),
+    }
+
+
+def _truth_at(session: Path, t_ns: np.ndarray) -> np.ndarray:
+    """Truth angles (N, 21) nearest in log time to each depth frame (evaluation only)."""
+    from handctl.errors import SessionFormatError
+    from handctl.session import topics
+    from handctl.session.reader import SessionReader
+
+    with SessionReader(session) as reader:
+        rows = [
+            (s.log_time_ns, s.value.angles) for s in reader.samples_of(topics.TRUTH_HAND_ANGLES)
+        ]
+    if not rows:
+        raise SessionFormatError(f"{session}: no {topics.TRUTH_HAND_ANGLES} (a simulated take?)")
+    tt = np.array([r[0] for r in rows], dtype=np.int64)
+    ang = np.array([r[1] for r in rows])
+    i = np.clip(np.searchsorted(tt, t_ns), 1, len(tt) - 1)
+    i = np.where(np.abs(tt[i - 1] - t_ns) <= np.abs(tt[i] - t_ns), i - 1, i)
+    return ang[i]
+
+
+def _round(d: Any) -> Any:
+    if isinstance(d, dict):
+        return {k: _round(v) for k, v in d.items()}
+    return round(d, 4) if isinstance(d, float) else d
+
+
+def accuracy(session: Path, subject: str, seed: int, plot: Path | None) -> dict[str, Any]:
+    """Depth, glove stand-in and merged accuracy on a recorded take (module docstring)."""
+    from handctl.perception.track import estimate_depth_track
+    from handctl.sim.subject import Subject
+
+    shape = Subject.from_name(subject).hand
+    t0 = time.perf_counter()
+    track = estimate_depth_track(session)
+    depth_s = time.perf_counter() - t0
+    truth = _truth_at(session, track.log_time_ns)
+    glove = glove_stand_in(truth, np.random.default_rng(seed))
+    t0 = time.perf_counter()
+    out = fuse_local_batch(
+        glove,
+        shape,
+        joints_Sc=track.joints_Sc,
+        alpha=track.alpha,
+        finger_ambiguous=track.finger_ambiguous,
+        hand_ambiguous=track.hand_ambiguous,
+        found=track.found,
+    )
+    fuse_s = time.perf_counter() - t0
+    depth = np.full_like(truth, np.nan)
+    depth[track.found] = inverse_kinematics(track.joints_Sc[track.found], shape)
+    scores = {
+        "depth": angle_accuracy(depth, truth),
+        "glove": angle_accuracy(glove, truth),
+        "merged": angle_accuracy(out.angles, truth),
+    }
+    merged_mode = out.hand_mode == "merged"
+    best_mae = min(scores["depth"]["joint_mae_rad"], scores["glove"]["joint_mae_rad"])
+    best_dev = min(
+        scores["depth"]["mean_angle_dev_rad"]["mean"],  # type: ignore[index]
+        scores["glove"]["mean_angle_dev_rad"]["mean"],  # type: ignore[index]
+    )
+    result = {
+        "session": str(session),
+        "subject": subject,
+        "frames": len(track),
+        "found": int(track.found.sum()),
+        "merged_frames": int(merged_mode.sum()),
+        "finger_sources_in_merged_frames": {
+            s: int(np.sum(out.source[merged_mode] == s)) for s in ("depth", "merged", "glove")
+        },
+        "local": scores,
+        "merged_over_best": {
+            "joint_mae": scores["merged"]["joint_mae_rad"] / best_mae,  # type: ignore[operator]
+            "mean_angle_dev": scores["merged"]["mean_angle_dev_rad"]["mean"] / best_dev,  # type: ignore[index]
+        },
+        "in_merged_frames": {
+            "depth": angle_accuracy(depth, truth, merged_mode)["joint_mae_rad"],
+            "glove": angle_accuracy(glove, truth, merged_mode)["joint_mae_rad"],
+            "merged": angle_accuracy(out.angles, truth, merged_mode)["joint_mae_rad"],
+        },
+        "variants": _variants(glove, shape, track, truth),
+        "depth_network_s": round(depth_s, 2),
+        "fusion_ms_per_frame": round(1e3 * fuse_s / len(track), 4),
+    }
+    if plot is not None:
+        t_s = (track.log_time_ns - track.log_time_ns[0]) * 1e-9
+        result["plot"] = str(_plot_fig8(plot, t_s, truth, depth, glove, out.angles, track.alpha))
+    return _round(result)
+
+
+def _variants(glove: np.ndarray, shape: HandShape, track: Any, truth: np.ndarray) -> dict:
+    """Merged accuracy with the choices of LocalFusionParams other than the defaults."""
+    out: dict[str, Any] = {}
+    for finger in ("glove", "alpha"):
+        for how in ("min", "mean", "product"):
+            prm = LocalFusionParams(angle_alpha=how, ambiguous_finger=finger)  # type: ignore[arg-type]
+            fused = fuse_local_batch(
+                glove,
+                shape,
+                joints_Sc=track.joints_Sc,
+                alpha=track.alpha,
+                finger_ambiguous=track.finger_ambiguous,
+                hand_ambiguous=track.hand_ambiguous,
+                found=track.found,
+                params=prm,
+            )
+            acc = angle_accuracy(fused.angles, truth)
+            out[f"ambiguous_finger={finger},angle_alpha={how}"] = {
+                "joint_mae_rad": acc["joint_mae_rad"],
+                "mean_angle_dev_mean_rad": acc["mean_angle_dev_rad"]["mean"],  # type: ignore[index]
+            }
+    return out
+
+
+def _plot_fig8(
+    path: Path,
+    t_s: np.ndarray,
+    truth: np.ndarray,
+    depth: np.ndarray,
+    glove: np.ndarray,
+    merged: np.ndarray,
+    alpha: np.ndarray,
+) -> Path:
+    """The paper's Fig. 8: mean joint angle of each pose over time, with the mean α below."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax, ax_a) = plt.subplots(
+        2, 1, figsize=(10, 5), sharex=True, gridspec_kw={"height_ratios": [3, 1]}
+    )
+    for name, a, colour in (
+        ("depth", depth, "tab:orange"),
+        ("glove", glove, "tab:green"),
+        ("merged", merged, "tab:blue"),
+        ("truth", truth, "tab:purple"),
+    ):
+        # Depth is NaN where no hand was found: gaps in its curve.
+        ax.plot(t_s, a.mean(axis=1), label=name, color=colour, lw=1.0)
+    ax.set_ylabel("mean joint angle (rad)")
+    ax.legend(loc="upper right", ncol=4)
+    ax_a.plot(t_s, alpha.mean(axis=1), color="k", lw=0.8)
+    ax_a.set_ylim(0.0, 1.0)
+    ax_a.set_ylabel("mean α")
+    ax_a.set_xlabel("time (s)")
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=2000, help="frames for the speed run")
+    ap.add_argument("--session", type=Path, help="recorded simulated take for the accuracy run")
+    ap.add_argument("--subject", default="eval-0001", help="subject of --session")
+    ap.add_argument("--seed", type=int, default=0, help="seed of the glove stand-in")
+    ap.add_argument("--plot", type=Path, help="write the Fig. 8 plot here (with --session)")
+    args = ap.parse_args()
+
+    from threadpoolctl import threadpool_limits
+
+    from handctl.sim.subject import Subject
+
+    with threadpool_limits(limits=1):
+        report: dict[str, Any] = {"speed": speed(args.frames, Subject.from_name(args.subject).hand)}
+        if args.session is not None:
+            report["accuracy"] = accuracy(args.session, args.subject, args.seed, args.plot)
+    print(json.dumps(report, indent=2))
+
+
+if __name__ == "__main__":
+    main()
