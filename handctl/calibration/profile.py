@@ -14,11 +14,21 @@ import re
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-from handctl.errors import CalibrationError, ConfigError
+import numpy as np
+
+from handctl.errors import CalibrationError, ConfigError, HandctlError
+
+if TYPE_CHECKING:
+    from handctl.body.skeleton import SegmentLengths
+    from handctl.calibration.bones import BoneCalibration
+    from handctl.calibration.camera_imu import CameraImuCalibration
+    from handctl.calibration.npose import NposeCalibration
+    from handctl.calibration.segments import SegmentCalibration
 
 __all__ = [
+    "HISTORY_FILE",
     "PROFILE_FILE",
     "PROFILE_FORMAT",
     "STEPS",
@@ -36,6 +46,18 @@ STEPS: tuple[str, ...] = ("npose", "camera_imu", "segments", "bones")
 
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,63}")
 SUBJECTS_ENV = "HANDCTL_SUBJECTS_DIR"
+HISTORY_FILE = "segment_filter.csv"
+"""The segment filter's history beside the profile: update, l1..l6, std_l1..std_l6 (m)."""
+
+
+def _typed(subject: str, step: str, make: Any, table: dict[str, Any]) -> Any:
+    """``make(table)`` with any malformed-table error as one CalibrationError line."""
+    try:
+        return make(table)
+    except CalibrationError as exc:
+        raise CalibrationError(f"profile of {subject!r}, [{step}]: {exc}") from None
+    except (KeyError, TypeError, ValueError, IndexError) as exc:
+        raise CalibrationError(f"profile of {subject!r}, [{step}] is malformed: {exc!r}") from None
 
 
 def check_subject_name(name: str) -> str:
@@ -184,6 +206,86 @@ class CalibrationProfile:
                 f"`handctl calibrate {cli} SESSION... --subject {self.subject}`"
             )
         return self.sections[step]
+
+    # -- typed steps -------------------------------------------------------------------------
+    def _table(self, step: str) -> dict[str, Any]:
+        return {k: v for k, v in self.section(step).items() if k != "provenance"}
+
+    def npose(self) -> NposeCalibration:
+        """The IMU mounting rotations (CalibrationError if absent or malformed)."""
+        from handctl.calibration.npose import NposeCalibration
+
+        return _typed(self.subject, "npose", NposeCalibration.from_dict, self._table("npose"))
+
+    def camera_imu(self) -> CameraImuCalibration:
+        """The camera-to-head-IMU rotation (CalibrationError if absent or malformed)."""
+        from handctl.calibration.camera_imu import CameraImuCalibration
+
+        return _typed(
+            self.subject, "camera_imu", CameraImuCalibration.from_dict, self._table("camera_imu")
+        )
+
+    def segments(self) -> SegmentCalibration:
+        """The segment lengths; the filter history is in :data:`HISTORY_FILE` beside the
+        profile, so the result carries only its final state."""
+        from handctl.calibration.segments import SegmentCalibration
+
+        table = self._table("segments")
+        if "history" not in table and "lengths_m" in table and "std_m" in table:
+            lengths = table["lengths_m"]
+            std = table["std_m"]
+            table["history"] = {
+                "updates": [table.get("n_updates", 0)],
+                "mean_m": [[lengths[k] for k in sorted(lengths)]],
+                "std_m": [[std[k] for k in sorted(std)]],
+            }
+        return _typed(self.subject, "segments", SegmentCalibration.from_dict, table)
+
+    def refined(self) -> Mapping[str, Any] | None:
+        """The ``segments.refined`` table (lengths, mountings and IMU headings refined jointly
+        on the camera's wrist positions), or None."""
+        if not self.has("segments"):
+            return None
+        table = self.sections["segments"].get("refined")
+        return table if isinstance(table, Mapping) else None
+
+    def segment_lengths(self) -> SegmentLengths:
+        """The segment lengths to track with: refined when the profile has them, else the
+        filter's (CalibrationError without a segments calibration)."""
+        from handctl.body.skeleton import SegmentLengths
+
+        refined = self.refined()
+        if refined is not None:
+            try:
+                return SegmentLengths(**{k: float(v) for k, v in refined["lengths_m"].items()})
+            except (KeyError, TypeError, ValueError, HandctlError) as exc:
+                raise CalibrationError(
+                    f"profile of {self.subject!r}, [segments.refined] is malformed: {exc}"
+                ) from None
+        return self.segments().lengths
+
+    def mountings(self) -> dict[str, np.ndarray]:
+        """``R_B_S`` (3, 3) per IMU location to track with: refined when the profile has them,
+        else the N-pose's (CalibrationError without an N-pose calibration)."""
+        from handctl.geometry.quaternions import matrix_from_quaternion
+
+        mounts = dict(self.npose().R_B_S)
+        refined = self.refined()
+        if refined is not None and isinstance(refined.get("mounts_q_B_S"), Mapping):
+            try:
+                for loc, q in refined["mounts_q_B_S"].items():
+                    mounts[loc] = matrix_from_quaternion(np.asarray(q, dtype=np.float64))
+            except (TypeError, ValueError, HandctlError) as exc:
+                raise CalibrationError(
+                    f"profile of {self.subject!r}, [segments.refined] mountings: {exc}"
+                ) from None
+        return mounts
+
+    def bones(self) -> BoneCalibration:
+        """The hand bone lengths and personalised hand shape."""
+        from handctl.calibration.bones import BoneCalibration
+
+        return _typed(self.subject, "bones", BoneCalibration.from_dict, self._table("bones"))
 
     # -- writing --------------------------------------------------------------------------------
     def with_sections(self, updates: Mapping[str, Mapping[str, Any]]) -> CalibrationProfile:

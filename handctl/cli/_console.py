@@ -33,3 +33,30 @@ def progress_bar(label: str, *, enabled: bool = True) -> Iterator[Callable[[floa
             progress.update(task, completed=done_s, total=total_s or None, done=done)
 
         yield update
+
+
+@contextlib.contextmanager
+def task_progress(*, enabled: bool = True) -> Iterator[Callable[[str, float, float], None]]:
+    """Progress bars for several named tasks; yields ``update(task, done, total)``, which adds
+    a bar the first time it sees a task."""
+    if not enabled:
+        yield lambda task, done, total: None
+        return
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        TextColumn("{task.percentage:>3.0f}%"),
+        TimeElapsedColumn(),
+        console=console,
+        transient=False,
+    ) as progress:
+        tasks: dict[str, int] = {}
+
+        def update(name: str, done: float, total: float) -> None:
+            if name not in tasks:
+                tasks[name] = progress.add_task(name, total=total or None)
+            progress.update(tasks[name], completed=done, total=total or None)
+
+        yield update

@@ -2,10 +2,12 @@
 
 Truth is the ``truth`` metadata record of a simulated session (this module is part of
 :mod:`handctl.evaluation`, one of the places allowed to read it). Figures: ``npose_deg`` (angle
-between the calibrated and the true mounting rotation, per IMU), ``camera_imu_deg``,
-``segments_m`` (calibrated minus true, per segment, and ``mean_abs``; the tape-measured baseline
-of Fig. 14 beside it), ``bones_mm`` (``mean_abs`` and per bone), and the segment filter's
-convergence plot (estimate ± σ against iterations, truth dashed).
+between the N-pose (Eq. 9) and the true mounting rotation, per IMU), ``mounting_deg`` (the same
+for the mountings tracking uses, refined on the camera's wrist positions), ``camera_imu_deg``,
+``segments_m`` (the lengths tracking uses minus the truth, per segment, ``mean_abs`` and
+``max_abs``), ``segments_filter_m`` (the paper's Kalman filter alone), ``segments_manual_m``
+(the tape-measured baseline of Fig. 14), ``bones_mm`` (``mean_abs`` and per bone), and the
+segment filter's convergence plot (estimate ± σ against iterations, truth dashed).
 """
 
 from __future__ import annotations
@@ -14,12 +16,17 @@ import csv
 import math
 from collections.abc import Mapping
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from handctl.body.skeleton import SEGMENT_NAMES
-from handctl.geometry.quaternions import quaternion_angle
+from handctl.calibration.profile import HISTORY_FILE
+from handctl.errors import HandctlError
+from handctl.geometry.quaternions import quaternion_angle, quaternion_from_matrix
+
+if TYPE_CHECKING:
+    from handctl.calibration.profile import CalibrationProfile
 
 __all__ = [
     "HISTORY_FILE",
@@ -29,14 +36,7 @@ __all__ = [
     "read_segment_history",
 ]
 
-HISTORY_FILE = "segment_filter.csv"
-"""The segment filter's history beside the profile: update, l1..l6, std_l1..std_l6 (m)."""
-
 _MOUNTS = {"head": "q_Bh_Sh", "upper_arm": "q_Bu_Su", "forearm": "q_Bf_Sf"}
-
-
-def _deg_between(q_a: Any, q_b: Any) -> float:
-    return float(np.degrees(quaternion_angle(np.asarray(q_a, float), np.asarray(q_b, float))))
 
 
 def read_segment_history(path: str | Path) -> dict[str, np.ndarray] | None:
@@ -58,8 +58,24 @@ def read_segment_history(path: str | Path) -> dict[str, np.ndarray] | None:
     return {"update": data[:, 0], "mean": data[:, 1:7], "std": data[:, 7:13]}
 
 
+def _rotation_deg(R_est: np.ndarray, q_true: Any) -> float:
+    q_est = quaternion_from_matrix(np.asarray(R_est, dtype=np.float64))
+    return float(np.degrees(quaternion_angle(q_est, np.asarray(q_true, dtype=np.float64))))
+
+
+def _step(profile: CalibrationProfile, step: str, errors: dict[str, str]) -> Any:
+    """The typed result of ``step``, or None (absent, or unreadable: noted in ``errors``)."""
+    if not profile.has(step):
+        return None
+    try:
+        return getattr(profile, step)()
+    except HandctlError as exc:
+        errors[step] = str(exc)
+        return None
+
+
 def calibration_section(
-    profile_sections: Mapping[str, Mapping[str, Any]],
+    profile: CalibrationProfile,
     truth: Mapping[str, Any] | None,
     *,
     manual_segments_m: Mapping[str, float] | None = None,
@@ -68,8 +84,7 @@ def calibration_section(
 
     Parameters
     ----------
-    profile_sections : mapping
-        The profile's step tables (``CalibrationProfile.sections``).
+    profile : CalibrationProfile
     truth : mapping or None
         The session's ``truth`` record (``q_Bh_Sh``, ``q_Bu_Su``, ``q_Bf_Sf``, ``q_Sh_Sc``,
         ``segments_m``, ``bone_lengths_m``); None for a session without truth.
@@ -79,59 +94,73 @@ def calibration_section(
     Returns
     -------
     dict
-        JSON-ready; steps absent from the profile are listed in ``missing``.
+        JSON-ready; steps absent from the profile are listed in ``missing``, unreadable ones
+        in ``errors``.
     """
-    present = [s for s in ("npose", "camera_imu", "segments", "bones") if s in profile_sections]
+    steps = ("npose", "camera_imu", "segments", "bones")
+    errors: dict[str, str] = {}
+    results = {s: _step(profile, s, errors) for s in steps}
     out: dict[str, Any] = {
-        "steps": present,
-        "missing": [s for s in ("npose", "camera_imu", "segments", "bones") if s not in present],
+        "steps": [s for s in steps if results[s] is not None],
+        "missing": [s for s in steps if not profile.has(s)],
         "truth": "absent" if truth is None else "present",
     }
+    if errors:
+        out["errors"] = errors
     if truth is None:
         return out
-    if "npose" in profile_sections:
-        table = profile_sections["npose"]
+    npose, cam, seg, bones = (results[s] for s in steps)
+    if npose is not None:
         out["npose_deg"] = {
-            loc: _deg_between(table[key], truth[key])
+            loc: _rotation_deg(npose.R_B_S[loc], truth[key])
             for loc, key in _MOUNTS.items()
-            if key in table and key in truth
+            if loc in npose.R_B_S and key in truth
         }
         if out["npose_deg"]:
             out["npose_deg"]["max"] = max(out["npose_deg"].values())
-    if "camera_imu" in profile_sections and "q_Sh_Sc" in truth:
-        out["camera_imu_deg"] = _deg_between(
-            profile_sections["camera_imu"]["q_Sh_Sc"], truth["q_Sh_Sc"]
-        )
-    if "segments" in profile_sections:
-        est = profile_sections["segments"]["lengths_m"]
+    if cam is not None and "q_Sh_Sc" in truth:
+        out["camera_imu_deg"] = _rotation_deg(cam.R_Sh_Sc, truth["q_Sh_Sc"])
+    if seg is not None:
         true = truth["segments_m"]
-        err = {n: float(est[n]) - float(true[n]) for n in SEGMENT_NAMES}
+
+        def seg_errors(est: Mapping[str, float]) -> dict[str, float]:
+            err = {n: float(est[n]) - float(true[n]) for n in SEGMENT_NAMES}
+            abs_err = np.abs(list(err.values()))
+            return {**err, "mean_abs": float(abs_err.mean()), "max_abs": float(abs_err.max())}
+
+        filt = {**seg_errors(seg.lengths.as_dict()), "updates": int(seg.n_updates)}
+        used = profile.segment_lengths().as_dict()
         out["segments_m"] = {
-            **err,
-            "mean_abs": float(np.mean(np.abs(list(err.values())))),
-            "max_abs": float(np.max(np.abs(list(err.values())))),
+            **seg_errors(used),
+            "updates": int(seg.n_updates),
+            "method": "refined" if profile.refined() is not None else "filter",
         }
-        if "updates" in profile_sections["segments"]:
-            out["segments_m"]["updates"] = int(profile_sections["segments"]["updates"])
+        out["segments_filter_m"] = filt
+        if profile.refined() is not None and npose is not None:
+            mounts = profile.mountings()
+            out["mounting_deg"] = {
+                loc: _rotation_deg(mounts[loc], truth[key])
+                for loc, key in _MOUNTS.items()
+                if loc in mounts and key in truth
+            }
+            if out["mounting_deg"]:
+                out["mounting_deg"]["max"] = max(out["mounting_deg"].values())
         if manual_segments_m is not None:
             merr = {n: float(manual_segments_m[n]) - float(true[n]) for n in SEGMENT_NAMES}
             out["segments_manual_m"] = {
                 **merr,
                 "mean_abs": float(np.mean(np.abs(list(merr.values())))),
             }
-    if "bones" in profile_sections and "bone_lengths_m" in truth:
-        est = np.asarray(profile_sections["bones"]["lengths_m"], dtype=np.float64).ravel()
+    if bones is not None and "bone_lengths_m" in truth:
+        est = np.asarray(bones.lengths_m, dtype=np.float64).ravel()
         true = np.asarray(truth["bone_lengths_m"], dtype=np.float64).ravel()
         if est.shape == true.shape:
             err_mm = (est - true) * 1e3
             out["bones_mm"] = {
                 "mean_abs": float(np.mean(np.abs(err_mm))),
                 "max_abs": float(np.max(np.abs(err_mm))),
-                "per_bone": [float(e) for e in err_mm],
+                "per_bone": dict(zip(bones.bone_names, err_mm.tolist(), strict=True)),
             }
-            names = profile_sections["bones"].get("names")
-            if isinstance(names, list) and len(names) == err_mm.size:
-                out["bones_mm"]["names"] = list(names)
         else:
             out["bones_mm"] = {"error": f"profile has {est.size} bones, truth {true.size}"}
     return out
@@ -224,7 +253,7 @@ def evaluate_calibration(
             if "manual_measurements" in records
             else None
         )
-    section = calibration_section(profile.sections, truth, manual_segments_m=manual)
+    section = calibration_section(profile, truth, manual_segments_m=manual)
     section["subject"] = profile.subject
     folder = profile_dir(profile.subject)
     section["profile"] = str((folder / "calibration.toml").resolve())

@@ -11,7 +11,8 @@ built only from the C² primitives of :mod:`handctl.sim.motion`:
     Like ``free``, while a book-sized box passes between the camera and the hand every few seconds.
 ``apriltag``
     The subject holds the AprilTag board (with its IMU) 0.3-0.7 m in front of the camera and turns
-    it through varied orientations (up to 40°), showing a new still view about every 2 s.
+    it through varied orientations (up to 40°), showing a new still view about every 2 s, and
+    turns and nods the head (±12° yaw and roll, ±10° pitch) to a new pose for each view.
 ``protocol``
     N-pose hold -> free motion with fists and self-occluding poses -> occluder passes -> the hand
     leaves the field of view -> back in view; phase lengths scale with the take duration.
@@ -832,6 +833,7 @@ _BOARD_ROLL_RAD = np.radians(25.0)
 _BOARD_MIN_SEPARATION_RAD = np.radians(8.0)
 _BOARD_MAX_OBLIQUITY_RAD = np.radians(60.0)
 _BOARD_MARGIN_PX = 12.0
+_HEAD_TURN_RAD = np.radians([12.0, 10.0, 12.0])  # head pose spread per view: yaw, pitch, roll
 
 
 def _board_facing(board: AprilTagBoard) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -873,16 +875,14 @@ def _apriltag_script(ctx: _Context) -> Motion:
     rng = ctx.child_rng()
     kin, intr = ctx.kin, ctx.intrinsics
 
-    # Head: nearly level (the camera's own downward pitch frames the board), moving slightly.
+    # Head: nearly level (the camera's own downward pitch frames the board). The user turns
+    # and nods the head to a new pose for every view (the calibration instructions say so):
+    # with the head still between views, its IMU rotates about different axes from view to
+    # view, which is what separates the camera-to-IMU rotation from the two IMUs' relative
+    # heading in the hand-eye solution (AX = YB needs rotations about non-parallel axes).
     head_home = np.array([0.05, 0.05, 0.0])
-    h = 1.5
-    n_head = int(np.ceil(d / h)) + 5
-    head_ctrl = head_home + rng.uniform(-1.0, 1.0, (n_head, 3)) * np.array([0.05, 0.04, 0.03])
-    head = UniformBSpline(-2.0 * h, h, head_ctrl)
     R_G_Bt = np.asarray(ctx.subject.R_G_Bt, dtype=np.float64)
-    R_Bt_Sc_nom, p_Bt_A_nom = kin.camera_in_trunk(head_home)
-    R_G_Sc_nom = R_G_Bt @ R_Bt_Sc_nom
-    p_G_A_nom = ctx.p_G_C + R_G_Bt @ p_Bt_A_nom
+    R_G_Sc_nom = R_G_Bt @ kin.camera_in_trunk(head_home)[0]
     R_G_ref = R_G_Sc_nom @ R_face
 
     times: list[float] = []
@@ -892,10 +892,13 @@ def _apriltag_script(ctx: _Context) -> Motion:
     orientations: list[FloatArray] = []
     arm = np.array([0.6, 0.3, 0.5, 1.6])
     t = 0.0
+    heads: list[FloatArray] = []
     while True:
         hold = float(rng.uniform(0.7, 1.1))
-        check_t = np.linspace(t, t + hold, 4)
-        cams = [kin.camera_in_trunk(hq) for hq in head(check_t)]
+        head_q = head_home + rng.uniform(-1.0, 1.0, 3) * _HEAD_TURN_RAD
+        cams = [kin.camera_in_trunk(head_q)]
+        R_G_Sc_view = R_G_Bt @ cams[0][0]
+        p_G_A_view = ctx.p_G_C + R_G_Bt @ cams[0][1]
         best: tuple[FloatArray, FloatArray] | None = None
         for attempt in range(400):
             phi = rng.uniform(0.0, 2.0 * np.pi)
@@ -914,8 +917,8 @@ def _apriltag_script(ctx: _Context) -> Motion:
                     z,
                 ]
             )
-            R_G_Sp = R_G_Sc_nom @ R_Sc_Sp
-            c_G = p_G_A_nom + R_G_Sc_nom @ c_Sc
+            R_G_Sp = R_G_Sc_view @ R_Sc_Sp
+            c_G = p_G_A_view + R_G_Sc_view @ c_Sc
             corners_G = c_G + (corners_Sp - centre_Sp) @ R_G_Sp.T
             normal_G = R_G_Sp @ (R_face.T @ np.array([0.0, 0.0, 1.0]))
             ok = True
@@ -940,13 +943,14 @@ def _apriltag_script(ctx: _Context) -> Motion:
                 best = (R_G_Sp, c_G)
                 break
         if best is None:  # nothing fits from this head pose: hold the previous view
-            R_G_Sp, c_G = (R_G_ref, p_G_A_nom + R_G_Sc_nom @ np.array([0.0, 0.0, 0.5]))
+            R_G_Sp, c_G = (R_G_ref, p_G_A_view + R_G_Sc_view @ np.array([0.0, 0.0, 0.5]))
             if keys:
                 R_G_Sp = R_G_ref @ _rotvec_matrix(keys[-1][:3])
                 c_G = keys[-1][3:]
         else:
             R_G_Sp, c_G = best
         orientations.append(R_G_Sp)
+        heads.append(head_q)
         rv = rotvec_from_quaternion(quaternion_from_matrix(R_G_ref.T @ R_G_Sp))
         keys.append(np.concatenate([rv, c_G]))
         # The right hand holds the board's right edge: the wrist a hand's breadth beside and a
@@ -971,6 +975,12 @@ def _apriltag_script(ctx: _Context) -> Motion:
         active_s=(-np.inf, np.inf),
     )
     arm_path = MoveHold(key_t, np.array(arms), key_h)
+    head = Sum(
+        (
+            MoveHold(key_t, np.array(heads), key_h),
+            SumOfSines.random(rng, np.full(3, 0.003), (0.2, 0.8)),  # a still head still sways
+        )
+    )
     body = Concat((head, arm_path))
     grip = 0.6 * HAND_POSES["pinch"] + 0.4 * HAND_POSES["grasp"]
     hand = Sum((Constant(grip), SumOfSines.random(rng, np.full(N_ANGLES, 0.01), (0.1, 0.4))))

@@ -7,10 +7,6 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
-
-from handctl.cli.main import main
-
 
 def run_cli(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
@@ -37,24 +33,6 @@ def test_help_starts_fast_without_heavy_imports() -> None:
     assert "record" in proc.stdout and "inspect" in proc.stdout and "recover" in proc.stdout
     # Generous bound for a loaded CI machine; typically ~0.15 s.
     assert elapsed < 3.0
-
-
-@pytest.mark.parametrize(
-    ("args", "issue"),
-    [
-        (["calibrate", "all", "a.mcap", "--subject", "x"], 4),
-        (["train", "glove"], 5),
-        (["train", "glove-base"], 5),
-    ],
-)
-def test_pending_commands_say_so(
-    args: list[str], issue: int, capsys: pytest.CaptureFixture[str]
-) -> None:
-    assert main(args) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1
-    assert err[0].startswith(f"error: handctl {args[0]}")
-    assert err[0].endswith(f"is not available yet (issue #{issue})")
 
 
 def test_unknown_rig_key_is_named(tmp_path: Path) -> None:

@@ -24,3 +24,29 @@ def protocol_take(tmp_path_factory: pytest.TempPathFactory) -> Path:
         "--duration",
         str(PROTOCOL_S),
     )
+
+
+@pytest.fixture(scope="session")
+def apriltag_take(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A short AprilTag take of the same subject: about 7 still board views, colour at 10 Hz,
+    only the head and board IMUs (what camera-to-IMU calibration reads)."""
+    path = tmp_path_factory.mktemp("takes") / "apriltag.mcap"
+    return record(
+        path,
+        "--scenario",
+        "apriltag",
+        "--subject",
+        "ci-subject",
+        "--seed",
+        "3",
+        "--duration",
+        "14",
+        "--set",
+        "devices.depth_camera.rate_hz=10",
+        "--set",
+        "devices.glove.enabled=false",
+        "--set",
+        "devices.imu_upper_arm.enabled=false",
+        "--set",
+        "devices.imu_forearm.enabled=false",
+    )
