@@ -13,6 +13,7 @@ import csv
 import io
 import time
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -392,20 +393,19 @@ def calibrate(
     folder = profile_dir(subject, root)
     tables: dict[str, dict[str, Any]] = {}
     run = CalibrationRun(previous, None, [])
-    history: dict[str, np.ndarray] | None = None
-    for name in CLI_STEPS[step]:
-        t0 = time.perf_counter()
-        if name == "npose":
-            tables[name], line = _run_npose(ctx, mixed)
-        elif name == "camera_imu":
-            tables[name], line = _run_camera_imu(ctx, min_views=min_views)
-        elif name == "segments":
-            tables[name], line, history = _run_segments(ctx, mixed, max_updates=max_updates)
-        else:
-            tables[name], line = _run_bones(ctx, mixed)
-        run.timings_s[name] = time.perf_counter() - t0
-        run.summary[name] = line
-        run.steps.append(name)
+    steps = CLI_STEPS[step]
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        # The board views (OpenCV) and the depth network (torch) both release the GIL: on a
+        # multi-core machine the camera-to-IMU step runs beside the depth poses.
+        board: Future[tuple[dict[str, Any], str, float]] | None = None
+        if "camera_imu" in steps and ("segments" in steps or "bones" in steps):
+            board = pool.submit(_timed, _run_camera_imu, ctx, min_views=min_views)
+        try:
+            _run_steps(ctx, steps, mixed, board, tables, run, min_views, max_updates)
+        finally:
+            if board is not None:
+                board.cancel()
+    history: dict[str, np.ndarray] | None = ctx.results.pop("_history", None)
     run.results = dict(ctx.results)
     run.profile = previous.with_sections(tables)
     if not dry_run:
@@ -414,3 +414,49 @@ def calibrate(
             write_history(folder / HISTORY_FILE, history)
         run.path = run.profile.save(root)
     return run
+
+
+def _timed(
+    fn: Callable[..., tuple[dict[str, Any], str]], *args: Any, **kw: Any
+) -> tuple[dict[str, Any], str, float]:
+    t0 = time.perf_counter()
+    table, line = fn(*args, **kw)
+    return table, line, time.perf_counter() - t0
+
+
+def _run_steps(
+    ctx: _Context,
+    steps: tuple[str, ...],
+    mixed: bool,
+    board: Future[tuple[dict[str, Any], str, float]] | None,
+    tables: dict[str, dict[str, Any]],
+    run: CalibrationRun,
+    min_views: int,
+    max_updates: int,
+) -> None:
+    for name in steps:
+        t0 = time.perf_counter()
+        if name == "npose":
+            tables[name], line = _run_npose(ctx, mixed)
+        elif name == "camera_imu" and board is not None:
+            # Depth poses first, while the board views are still being read.
+            t_track = time.perf_counter()
+            for path in ctx.body_sessions("segments", mixed=mixed):
+                ctx.track(path)
+            run.timings_s["depth_poses"] = time.perf_counter() - t_track
+            tables[name], line, elapsed = board.result()
+            run.timings_s[name] = elapsed
+            run.summary[name] = line
+            run.steps.append(name)
+            continue
+        elif name == "camera_imu":
+            tables[name], line = _run_camera_imu(ctx, min_views=min_views)
+        elif name == "segments":
+            tables[name], line, ctx.results["_history"] = _run_segments(
+                ctx, mixed, max_updates=max_updates
+            )
+        else:
+            tables[name], line = _run_bones(ctx, mixed)
+        run.timings_s[name] = time.perf_counter() - t0
+        run.summary[name] = line
+        run.steps.append(name)

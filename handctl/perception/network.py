@@ -189,12 +189,16 @@ def aggregate(
     heat = outputs["heat3d"].clamp(0.0, 1.0)
     heat = torch.where(valid, heat, torch.zeros_like(heat)).reshape(b, N_JOINTS, -1)
     offset = outputs["offset"].reshape(b, N_JOINTS, 3, -1)
-    offset = offset / offset.norm(dim=2, keepdim=True).clamp_min(1e-6)
-    pts = points.reshape(b, 1, 3, -1)
-    votes = pts + config.radius * (1.0 - heat).unsqueeze(2) * offset  # (B, J, 3, P)
-    k = min(config.top_k, heat.shape[-1])
+    n_px = heat.shape[-1]
+    k = min(config.top_k, n_px)
     top, idx = heat.topk(k, dim=-1)
-    chosen = votes.gather(3, idx.unsqueeze(2).expand(b, N_JOINTS, 3, k))
+    # Only the top-k pixels vote: gather them before normalising the offsets (the same votes
+    # as over all pixels, at a fraction of the cost).
+    gather = idx.unsqueeze(2).expand(b, N_JOINTS, 3, k)
+    off = offset.gather(3, gather)
+    off = off / off.norm(dim=2, keepdim=True).clamp_min(1e-6)
+    pts = points.reshape(b, 1, 3, n_px).expand(b, N_JOINTS, 3, n_px).gather(3, gather)
+    chosen = pts + config.radius * (1.0 - top).unsqueeze(2) * off  # (B, J, 3, k)
     weights = top + 1e-6
     return (chosen * weights.unsqueeze(2)).sum(-1) / weights.sum(-1, keepdim=True)
 
