@@ -1,4 +1,5 @@
-"""``handctl eval``: replay a session and write metrics and plots (perception: issue 3)."""
+"""``handctl eval``: replay a session and write metrics and plots (perception: issue 3; the
+fusion engine's ``local``, ``global`` and ``timing`` sections and ``fused.mcap``: issue 6)."""
 
 from __future__ import annotations
 
@@ -29,9 +30,21 @@ def eval_session(
     model: Path | None = typer.Option(
         None, "--model", help="Depth-to-pose weights (.pt); default: the shipped weights."
     ),
+    sections: str | None = typer.Option(
+        None,
+        "--sections",
+        help="Comma-separated: perception, calibration, glove, fusion (default: all the session "
+        "allows; fusion is left out with --frames/--every).",
+    ),
+    glove_model: Path | None = typer.Option(
+        None, "--glove-model", help="Glove model (.pt) for fusion; default: personal, else base."
+    ),
+    fused: bool = typer.Option(
+        True, "--fused/--no-fused", help="Write fused.mcap (input streams plus /fusion/*)."
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
-    """Replay a session's depth frames through the depth-to-pose network and report metrics."""
+    """Replay a session through perception and the fusion engine and report metrics."""
     from handctl.cli._console import console, progress_bar
     from handctl.evaluation.run import EvalConfig, prepare_eval
 
@@ -43,12 +56,73 @@ def eval_session(
         frames=frames,
         every=every,
         model=None if model is None else str(model),
+        sections=sections,
+        glove_model=None if glove_model is None else str(glove_model),
+        write_fused=fused,
     )
     job = prepare_eval(config)  # bad input fails here, before the progress bar
-    with progress_bar("perception", enabled=not quiet) as update:
+    with progress_bar(" + ".join(job.sections), enabled=not quiet) as update:
         result = job.run(update)
-    p = result.metrics["perception"]
-    line = f"wrote [bold]{result.metrics_path}[/]: {p['frames']} frames"
+    console.print(f"wrote [bold]{result.metrics_path}[/] ({', '.join(job.sections)})")
+    if "perception" in job.sections:
+        console.print(_perception_line(result.metrics["perception"]))
+    if "calibration" in job.sections:
+        console.print(_calibration_line(result.metrics["calibration"]))
+    if "glove" in job.sections:
+        console.print(_glove_line(result.metrics["glove"]))
+    if "fusion" in job.sections:
+        console.print(_fusion_line(result.metrics))
+    from handctl.evaluation.html_report import write_html_report
+
+    console.print(f"report: [bold]{write_html_report(result.metrics_path.parent)}[/]")
+
+
+def _calibration_line(c: dict) -> str:
+    if c.get("truth") != "present":
+        return f"calibration: steps {', '.join(c.get('steps', [])) or 'none'} (no truth)"
+    parts = []
+    if "mounting_deg" in c or "npose_deg" in c:
+        m = c.get("mounting_deg", c.get("npose_deg", {}))
+        parts.append(f"mountings max {_fmt(m.get('max'), '°')}")
+    if "camera_imu_deg" in c:
+        parts.append(f"camera-IMU {_fmt(c['camera_imu_deg'], '°')}")
+    if "segments_m" in c:
+        parts.append(f"segments mean abs {_fmt(1e3 * c['segments_m']['mean_abs'], ' mm')}")
+    if "bones_mm" in c and "mean_abs" in c["bones_mm"]:
+        parts.append(f"bones mean abs {_fmt(c['bones_mm']['mean_abs'], ' mm')}")
+    return "calibration: " + (", ".join(parts) or "no steps in the profile")
+
+
+def _glove_line(g: dict) -> str:
+    if g.get("truth") != "present":
+        return f"glove: models {', '.join(g['models'])} (no truth)"
+    maes = ", ".join(f"{k} {_fmt(v, ' rad')}" for k, v in g["mae_rad"].items())
+    return f"glove: joint angle error {maes}"
+
+
+def _fusion_line(m: dict) -> str:
+    loc, glo, tim = m["local"], m["global"], m["timing"]
+    line = f"fusion: {tim['estimates']['camera']} camera frames"
+    if loc.get("truth") == "present":
+        mae = loc["joint_mae_rad"]
+        line += (
+            f", joint MAE depth {_fmt(mae['depth'], ' rad')} glove {_fmt(mae['glove'], ' rad')}"
+            f" merged {_fmt(mae['merged'], ' rad')}"
+        )
+    if glo.get("truth") == "present":
+        err = glo["position_error_m"]["fused"]
+        line += (
+            f", hand position error visible {_fmt(err['visible']['mean'], ' m')}"
+            f" occluded {_fmt(err['occluded']['mean'], ' m')}"
+        )
+    else:
+        line += " (no truth in this session)"
+    line += f", {_fmt(tim['realtime_factor'])}x real time"
+    return line
+
+
+def _perception_line(p: dict) -> str:
+    line = f"perception: {p['frames']} frames"
     if p.get("truth") == "present":
         err = p["joint_error_mm"]
         line += (
@@ -60,4 +134,4 @@ def eval_session(
     else:
         line += f", hand found {_fmt(p['hand_found_share'])} (no truth in this session)"
     line += f", {_fmt(p['timing']['ms_per_frame_mean'], ' ms')}/frame"
-    console.print(line)
+    return line

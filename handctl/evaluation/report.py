@@ -1,10 +1,10 @@
 """The outputs of ``handctl eval``: ``metrics.json`` written section by section, ``config.toml``.
 
-``metrics.json`` holds one top-level object per part of the system (``perception`` now;
-``calibration``, ``glove``, ``local`` and ``global`` as their issues land) plus ``meta`` (who
-wrote it, from which session, when). :func:`update_metrics` replaces the sections it is given and
-keeps the others, so parts can be evaluated separately into one report folder. Writes are atomic
-(temporary file, then rename): a crash never leaves half a report.
+``metrics.json`` holds one top-level object per part of the system (``perception``,
+``calibration``, ``glove``, ``local``, ``global`` and ``timing`` as their issues land) plus
+``meta`` (who wrote it, from which session, when). :func:`update_metrics` replaces the sections it
+is given and keeps the others, so parts can be evaluated separately into one report folder.
+Writes are atomic (temporary file, then rename): a crash never leaves half a report.
 """
 
 from __future__ import annotations
@@ -33,7 +33,14 @@ __all__ = [
 ]
 
 METRICS_FILE = "metrics.json"
-SECTIONS: tuple[str, ...] = ("perception", "calibration", "glove", "local", "global")
+SECTIONS: tuple[str, ...] = (
+    "perception",
+    "calibration",
+    "glove",
+    "local",
+    "global",
+    "timing",
+)
 """The sections of ``metrics.json``; a new part of the evaluation adds its name here."""
 
 

@@ -1,8 +1,17 @@
 """``handctl eval`` in one call: replay a session, score it, write the report folder.
 
-Outputs in ``out``: ``metrics.json`` (the ``perception`` section, merged with any sections already
-there), ``config.toml`` (the resolved options and the git revision) and ``plots/`` (the paper's
-Fig. 3 for a few frames, α against joint error).
+Outputs in ``out``: ``metrics.json`` (the sections that ran, merged with any sections already
+there), ``config.toml`` (the resolved options and the git revision), ``plots/`` and, when the
+fusion ran, ``fused.mcap`` (the session's streams plus ``/fusion/*``).
+
+Sections (``EvalConfig.sections``, the CLI's ``--sections``): ``perception`` (depth frames
+through the network, Fig. 3), ``calibration`` (the subject's profile against the truth; needs
+``--subject``), ``glove`` (each glove model against the truth, Fig. 12-13), ``fusion`` (the
+engine over the whole take: the ``local``, ``global`` and ``timing`` sections). Without
+``sections`` (auto): perception; calibration with a subject; glove when the session has glove
+readings; fusion when the session has the IMU, glove and depth streams and neither ``frames`` nor
+``every`` asked for a quick subsampled look (they select the perception frames only; fusion
+always replays every frame).
 
 Test hook: :func:`run_eval` and :func:`prepare_eval` take an ``estimator``; without one they call
 the module-level :func:`load_estimator`, which tests may replace (``monkeypatch.setattr``) to
@@ -37,6 +46,9 @@ __all__ = [
 ]
 
 _DEVICE = re.compile(r"cpu|cuda(:\d+)?")
+EVAL_SECTIONS: tuple[str, ...] = ("perception", "calibration", "glove", "fusion")
+"""What ``--sections`` may name (``fusion`` writes the ``local``, ``global`` and ``timing``
+sections of ``metrics.json``)."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +70,16 @@ class EvalConfig:
     )
     figure_frames: int = doc_field(3, "frames drawn as confidence figures (paper Fig. 3)")
     figure_joints: int = doc_field(4, "joints per confidence figure, spread over the alpha range")
+    sections: str | None = doc_field(
+        None,
+        "comma-separated sections to run: perception, calibration, glove, fusion "
+        "(default: what the session and options allow)",
+    )
+    glove_model: str | None = doc_field(
+        None, "glove model (.pt) for fusion; default: the subject's personal model, else the base"
+    )
+    depth_batch: int = doc_field(16, "depth frames per network call in the fusion replay")
+    write_fused: bool = doc_field(True, "write fused.mcap (input streams plus /fusion/*)")
 
     def __post_init__(self) -> None:
         if not _DEVICE.fullmatch(self.device):
@@ -70,6 +92,24 @@ class EvalConfig:
                 raise ConfigError(f"--{name} must be positive, got {value}")
         if self.figure_frames < 0 or self.figure_joints <= 0:
             raise ConfigError("figure_frames must be >= 0 and figure_joints > 0")
+        if self.depth_batch <= 0:
+            raise ConfigError(f"depth_batch must be positive, got {self.depth_batch}")
+        if self.sections is not None:
+            names = self.section_list()
+            unknown = [n for n in names if n not in EVAL_SECTIONS]
+            if unknown or not names:
+                raise ConfigError(
+                    f"--sections: unknown section(s) {unknown or [self.sections]}; known: "
+                    f"{', '.join(EVAL_SECTIONS)}"
+                )
+            if "calibration" in names and self.subject is None:
+                raise ConfigError("--sections calibration needs --subject")
+
+    def section_list(self) -> list[str]:
+        """The sections named by :attr:`sections` (empty when auto)."""
+        if self.sections is None:
+            return []
+        return [n.strip() for n in self.sections.split(",") if n.strip()]
 
 
 @dataclass(frozen=True)
@@ -148,6 +188,7 @@ class PreparedEval:
     out: Path
     estimator: PoseEstimator
     profile: CalibrationProfile | None = None
+    sections: tuple[str, ...] = ("perception",)
 
     def run(self, progress: Callable[[float, float], None] | None = None) -> EvalResult:
         """Replay, score and write the report (see :func:`run_eval`)."""
@@ -186,7 +227,41 @@ def prepare_eval(config: EvalConfig, *, estimator: PoseEstimator | None = None) 
         from handctl.calibration.profile import CalibrationProfile
 
         profile = CalibrationProfile.for_subject(config.subject, missing_ok=True)
-    return PreparedEval(config, session, out, estimator, profile)
+    return PreparedEval(config, session, out, estimator, profile, _resolve_sections(config))
+
+
+def _resolve_sections(config: EvalConfig) -> tuple[str, ...]:
+    """The sections to run (see the module docstring); fusion's inputs are checked here, so that
+    an explicit ``--sections fusion`` on a session without IMUs fails before any work."""
+    from handctl.errors import HandctlError
+    from handctl.evaluation.fusion import check_fusion_session
+
+    named = config.section_list()
+    if named:
+        if "fusion" in named:
+            check_fusion_session(config.session)
+        return tuple(n for n in EVAL_SECTIONS if n in named)
+    out = ["perception"]
+    if config.subject is not None:
+        out.append("calibration")
+    if _has_glove(config.session):
+        out.append("glove")
+    if config.frames is None and config.every is None:
+        try:
+            check_fusion_session(config.session)
+            out.append("fusion")
+        except HandctlError:
+            pass  # e.g. a depth-only recording: perception alone
+    return tuple(out)
+
+
+def _has_glove(session: str | Path) -> bool:
+    from handctl.session.reader import SessionReader
+    from handctl.session.topics import GLOVE_RAW
+
+    with SessionReader(session) as reader:
+        info = reader.topics().get(GLOVE_RAW)
+    return bool(info and info.count > 0)
 
 
 def run_eval(
@@ -215,10 +290,78 @@ def run_eval(
 
 def _run(job: PreparedEval, progress: Callable[[float, float], None] | None) -> EvalResult:
     from handctl import __version__
+    from handctl.evaluation.report import git_revision, update_metrics, write_config
+
+    config, session, out = job.config, job.session, job.out
+    sections: dict[str, Any] = {}
+    plots: list[Path] = []
+    plots_dir = out / "plots"
+    if "perception" in job.sections:
+        section, plots = _perception(job, progress)
+        sections["perception"] = section
+    if "fusion" in job.sections:
+        sections.update(_fusion(job, progress))
+    revision = git_revision()
+    meta = {
+        "session": str(session.resolve()),
+        "session_record": _session_meta(session),
+        "subject": config.subject,
+        "sections_run": list(job.sections),
+        "handctl_version": __version__,
+        "git_revision": revision,
+        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
+    }
+    if "calibration" in job.sections and job.profile is not None:
+        from handctl.evaluation.calibration import evaluate_calibration
+
+        sections["calibration"] = evaluate_calibration(session, job.profile, plots_dir, out)
+    if "glove" in job.sections:
+        from handctl.evaluation.glove import glove_section
+
+        sections["glove"] = glove_section(
+            session, config.subject, plots_dir, out, device=config.device
+        )
+    metrics = update_metrics(out, sections, meta)
+    header = (
+        "Resolved options of `handctl eval` for this report.\n"
+        f"handctl {__version__}, git revision {revision or 'unknown'}."
+    )
+    config_path = write_config(out, config, header)
+    return EvalResult(metrics, out / "metrics.json", config_path, plots)
+
+
+def _fusion(
+    job: PreparedEval, progress: Callable[[float, float], None] | None
+) -> dict[str, dict[str, Any]]:
+    """The engine over the whole take: ``local``, ``global`` and ``timing``; ``fused.mcap``."""
+    from handctl.evaluation.fusion import FUSED_FILE, fusion_sections, replay_fusion
+    from handctl.fusion.engine import FusionParams
+    from handctl.fusion.setup import build_setup
+
+    config = job.config
+    setup, sources = build_setup(
+        job.session,
+        job.profile,
+        depth_estimator=job.estimator,
+        glove_model_path=config.glove_model,
+        device="cuda" if config.device.startswith("cuda") else "cpu",
+        params=FusionParams(depth_batch=config.depth_batch),
+    )
+    fused = job.out / FUSED_FILE if config.write_fused else None
+    replay = replay_fusion(job.session, setup, fused_path=fused, progress=progress)
+    result = fusion_sections(
+        job.session, replay, setup, sources.as_dict(), job.out / "plots", job.out
+    )
+    result["timing"]["device"] = config.device
+    return result
+
+
+def _perception(
+    job: PreparedEval, progress: Callable[[float, float], None] | None
+) -> tuple[dict[str, Any], list[Path]]:
     from handctl.evaluation.figures import plot_alpha_vs_error, plot_confidence_frames
     from handctl.evaluation.perception import perception_section
     from handctl.evaluation.replay import replay_perception
-    from handctl.evaluation.report import git_revision, update_metrics, write_config
 
     config, session, out, estimator = job.config, job.session, job.out, job.estimator
     result = replay_perception(
@@ -244,25 +387,4 @@ def _run(job: PreparedEval, progress: Callable[[float, float], None] | None) -> 
     if scatter is not None:
         plots.append(scatter)
     section["plots"] = [str(p.relative_to(out)) for p in plots]
-
-    revision = git_revision()
-    meta = {
-        "session": str(session.resolve()),
-        "session_record": _session_meta(session),
-        "subject": config.subject,
-        "handctl_version": __version__,
-        "git_revision": revision,
-        "created_utc": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-    }
-    sections: dict[str, Any] = {"perception": section}
-    if job.profile is not None:
-        from handctl.evaluation.calibration import evaluate_calibration
-
-        sections["calibration"] = evaluate_calibration(session, job.profile, plots_dir, out)
-    metrics = update_metrics(out, sections, meta)
-    header = (
-        "Resolved options of `handctl eval` for this report.\n"
-        f"handctl {__version__}, git revision {revision or 'unknown'}."
-    )
-    config_path = write_config(out, config, header)
-    return EvalResult(metrics, out / "metrics.json", config_path, plots)
+    return section, plots

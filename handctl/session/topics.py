@@ -15,6 +15,11 @@ __all__ = [
     "COLOR_INFO",
     "DEPTH_IMAGE",
     "DEPTH_INFO",
+    "FUSION_HAND_ALPHA",
+    "FUSION_HAND_ANGLES",
+    "FUSION_HAND_JOINTS",
+    "FUSION_HAND_POSITION",
+    "FUSION_PREFIX",
     "GLOVE_RAW",
     "IMU_BOARD",
     "IMU_FOREARM",
@@ -47,6 +52,17 @@ DEPTH_IMAGE = "/camera/depth/image_raw"
 DEPTH_INFO = "/camera/depth/camera_info"
 COLOR_IMAGE = "/camera/color/image_raw"
 COLOR_INFO = "/camera/color/camera_info"
+
+FUSION_PREFIX = "/fusion/"
+FUSION_HAND_JOINTS = "/fusion/hand/joints"
+"""Fused H_D joints in the camera frame (``HandJointsSample``), written by ``handctl eval``."""
+FUSION_HAND_ANGLES = "/fusion/hand/angles"
+"""Fused H_G angles (``HandAnglesSample``)."""
+FUSION_HAND_POSITION = "/fusion/hand/position"
+"""Fused hand (wrist centre) position in the camera frame (``PointSample``)."""
+FUSION_HAND_ALPHA = "/fusion/hand/alpha"
+"""Per-joint depth confidence the pose was merged with, 23 values in joint order
+(``HandAnglesSample`` used as a plain float array; 0 = glove only)."""
 
 TRUTH_PREFIX = "/truth/"
 TRUTH_HAND_ANGLES = "/truth/hand/angles"

@@ -1,0 +1,114 @@
+"""Real-time factor of the fusion engine on a 60 s session, depth network included.
+
+The whole replay of :func:`handctl.evaluation.fusion.replay_fusion` is timed: reading and
+decoding the session's sensor streams, the depth-to-pose network on every depth frame (batched,
+``--batch``), the glove model, local fusion at camera rate and the EKF at IMU rate. Writing
+``fused.mcap`` is not part of it (``handctl eval`` reports it separately). Without ``--session``
+a 60 s ``protocol`` take of the held-out subject ``eval-0001`` is recorded first (not timed).
+
+Prints one JSON object: session seconds, wall seconds, ``realtime_factor`` (session s / wall s),
+the time in the network (ms per frame) and in the glove model, the torch threads and device.
+
+Run: ``python benchmarks/bench_fusion.py [--session FILE] [--subject NAME] [--device cpu|cuda]
+[--batch N] [--threads N] [--duration S]``
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--session", type=Path, help="session to replay (default: record one)")
+    parser.add_argument("--subject", help="subject profile to use (default: the rig's defaults)")
+    parser.add_argument("--device", default="cpu", help="torch device of both networks")
+    parser.add_argument("--batch", type=int, default=16, help="depth frames per network call")
+    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's)")
+    parser.add_argument("--duration", type=float, default=60.0, help="recorded take, s")
+    parser.add_argument("--glove-model", help="glove model .pt (default: personal, else base)")
+    args = parser.parse_args()
+
+    import torch
+
+    if args.threads > 0:
+        torch.set_num_threads(args.threads)
+    from handctl.calibration.profile import CalibrationProfile
+    from handctl.evaluation.fusion import replay_fusion
+    from handctl.fusion.engine import FusionParams
+    from handctl.fusion.setup import build_setup
+    from handctl.perception.estimator import DepthPoseEstimator
+
+    with tempfile.TemporaryDirectory() as tmp:
+        session = args.session
+        if session is None:
+            from handctl.cli.main import main as cli
+
+            session = Path(tmp) / "protocol.mcap"
+            rc = cli(
+                [
+                    "record",
+                    "--quiet",
+                    "--scenario",
+                    "protocol",
+                    "--subject",
+                    "eval-0001",
+                    "--seed",
+                    "1",
+                    "--duration",
+                    str(args.duration),
+                    "--out",
+                    str(session),
+                ]
+            )
+            if rc != 0:
+                raise SystemExit(rc)
+        profile = (
+            None
+            if args.subject is None
+            else CalibrationProfile.for_subject(args.subject, missing_ok=True)
+        )
+        estimator = DepthPoseEstimator.load(None, device=args.device)
+        setup, sources = build_setup(
+            session,
+            profile,
+            depth_estimator=estimator,
+            glove_model_path=args.glove_model,
+            device="cuda" if args.device.startswith("cuda") else "cpu",
+            params=FusionParams(depth_batch=args.batch),
+        )
+        t0 = time.perf_counter()
+        replay = replay_fusion(session, setup)
+        total = time.perf_counter() - t0
+    frames = replay.counts["camera"]
+    print(
+        json.dumps(
+            {
+                "benchmark": "fusion_engine_replay",
+                "session": str(args.session) if args.session else "recorded eval-0001 protocol",
+                "duration_s": replay.duration_s,
+                "wall_s": replay.wall_s,
+                "replay_call_s": total,
+                "realtime_factor": replay.duration_s / replay.wall_s,
+                "depth_network_s": replay.depth_s,
+                "depth_ms_per_frame": 1000.0 * replay.depth_s / max(frames, 1),
+                "glove_model_s": replay.glove_s,
+                "other_s": replay.wall_s - replay.depth_s - replay.glove_s,
+                "samples": replay.counts,
+                "estimates": len(replay.estimates),
+                "depth_batch": args.batch,
+                "device": args.device,
+                "torch_threads": torch.get_num_threads(),
+                "calibration_source": sources.as_dict(),
+            },
+            indent=2,
+        )
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,209 @@
+"""``handctl eval --sections fusion`` end to end on a recorded 6 s protocol take: the ``local``,
+``global`` and ``timing`` sections, the plots and ``fused.mcap``; the same fused output with
+every ``/truth`` topic stripped (no leak); clear errors for sessions fusion cannot run on.
+
+Stand-ins keep it fast: the depth estimator puts the default hand at the nearest blob's centre
+(depth image and intrinsics only), the glove model maps the readings linearly to angles.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+from handctl.cli.main import main
+from handctl.session.reader import SessionReader
+from handctl.session.strip import strip_truth
+from handctl.session.topics import (
+    DEPTH_IMAGE,
+    DEPTH_INFO,
+    FUSION_HAND_ALPHA,
+    FUSION_HAND_ANGLES,
+    FUSION_HAND_JOINTS,
+    FUSION_HAND_POSITION,
+    TRUTH_HAND_POSITION,
+)
+from handctl.session.writer import SessionWriter
+
+
+class BlobHand:
+    """The default hand (all angles 0.3 rad) with its wrist at the centre of the pixels nearer
+    than 0.7 m; alpha 0.6 everywhere; no hand below 300 such pixels."""
+
+    def estimate_batch(self, frames: list[np.ndarray], intrinsics: Any) -> list[Any]:
+        from handctl.body.hand import default_hand_shape, forward_kinematics
+        from handctl.perception.confidence import ambiguity
+
+        hand = forward_kinematics(np.full(21, 0.3), default_hand_shape())
+        out = []
+        for depth in frames:
+            near = (depth > 100) & (depth < 700)
+            if near.sum() < 300:
+                alpha = np.zeros(23)
+                out.append(
+                    SimpleNamespace(
+                        found=False,
+                        joints_Sc=np.full((23, 3), np.nan),
+                        alpha=alpha,
+                        ambiguity=ambiguity(alpha),
+                    )
+                )
+                continue
+            v, u = np.nonzero(near)
+            z = depth[v, u].mean() / 1000.0
+            c = np.array(
+                [
+                    (u.mean() - intrinsics.cx) * z / intrinsics.fx,
+                    (v.mean() - intrinsics.cy) * z / intrinsics.fy,
+                    z,
+                ]
+            )
+            alpha = np.full(23, 0.6)
+            out.append(
+                SimpleNamespace(
+                    found=True, joints_Sc=hand + c, alpha=alpha, ambiguity=ambiguity(alpha)
+                )
+            )
+        return out
+
+
+class LinearGlove:
+    """Angles = 0.02 x the first 21 channels (pF)."""
+
+    def predict(self, readings: Any) -> np.ndarray:
+        return 0.02 * np.asarray(readings, dtype=np.float64)[:, :21]
+
+
+@pytest.fixture(scope="module")
+def take(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    path = tmp_path_factory.mktemp("take") / "protocol.mcap"
+    rc = main(
+        [
+            "record",
+            "--quiet",
+            "--scenario",
+            "protocol",
+            "--subject",
+            "ci-fusion",
+            "--duration",
+            "6",
+            "--seed",
+            "4",
+            "--out",
+            str(path),
+        ]
+    )
+    assert rc == 0
+    return path
+
+
+@pytest.fixture
+def stand_ins(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr("handctl.evaluation.run.load_estimator", lambda model, device: BlobHand())
+    monkeypatch.setattr(
+        "handctl.fusion.setup._glove_model",
+        lambda subject, path, device: (LinearGlove(), "stand-in"),
+    )
+
+
+def _fusion_topics(path: Path) -> dict[str, list[Any]]:
+    with SessionReader(path) as reader:
+        topics = reader.topics()
+        out = {}
+        for topic in (
+            FUSION_HAND_POSITION,
+            FUSION_HAND_ANGLES,
+            FUSION_HAND_JOINTS,
+            FUSION_HAND_ALPHA,
+        ):
+            out[topic] = [(s.log_time_ns, s.value) for s in reader.samples_of(topic)]
+        out["topics"] = sorted(topics)
+    return out
+
+
+def test_eval_fusion_with_and_without_truth(take: Path, stand_ins: None, tmp_path: Path) -> None:
+    out = tmp_path / "report"
+    rc = main(["eval", str(take), "--out", str(out), "--sections", "fusion", "--quiet"])
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert "perception" not in m and m["meta"]["sections_run"] == ["fusion"]
+    loc, glo, tim = m["local"], m["global"], m["timing"]
+    assert loc["truth"] == "present" and glo["truth"] == "present"
+    # No profile: the rig's defaults, and the report says which.
+    src = loc["calibration_source"]
+    assert src["segments"] == "population prior (height)" and src["camera_imu"] == "nominal"
+    assert src["glove_model"] == "stand-in" and glo["calibration_source"] == src
+    for name in ("depth", "glove", "merged"):
+        assert loc["joint_mae_rad"][name] > 0
+        dev = loc["mean_angle_dev_rad"][name]
+        assert dev["median"] >= 0 and dev["var"] >= 0 and dev["mean"] > 0
+        assert len(loc["per_angle"][name]) == 21
+    assert loc["frames"]["glove"] == loc["frames"]["merged"] == loc["camera_frames"]
+    assert 0 < loc["frames"]["depth"] <= loc["camera_frames"]
+    errors = glo["position_error_m"]
+    n_all = errors["fused"]["all"]["n"]
+    assert n_all == glo["estimates"] == tim["estimates"]["camera"] + tim["estimates"]["glove"]
+    for name in ("fused", "imu_auto", "imu_manual", "camera"):
+        for part in ("visible", "occluded"):
+            s = errors[name][part]
+            if s["n"]:
+                assert 0 <= s["median"] <= s["p90"] and s["mean"] > 0
+    # The protocol's occlusion and out-of-view phases fall in a 6 s take too.
+    assert errors["fused"]["occluded"]["n"] > 0 and errors["fused"]["visible"]["n"] > 0
+    assert errors["fused"]["visible"]["n"] + errors["fused"]["occluded"]["n"] == n_all
+    assert tim["wall_s"] > 0 and tim["realtime_factor"] == pytest.approx(
+        tim["duration_s"] / tim["wall_s"]
+    )
+    assert tim["samples"]["camera"] == 180 and tim["samples"]["glove"] == 360
+    for p in [*loc["plots"], *glo["plots"]]:
+        assert (out / p).stat().st_size > 5000
+    assert len(loc["plots"]) == 1 and len(glo["plots"]) == 2
+
+    fused = _fusion_topics(out / "fused.mcap")
+    assert len(fused[FUSION_HAND_POSITION]) == n_all
+    assert len(fused[FUSION_HAND_JOINTS]) == len(fused[FUSION_HAND_ALPHA]) == n_all
+    assert TRUTH_HAND_POSITION in fused["topics"] and DEPTH_IMAGE in fused["topics"]
+    alphas = np.array([v.angles for _, v in fused[FUSION_HAND_ALPHA]])
+    assert alphas.shape == (n_all, 23) and set(np.unique(alphas)) <= {0.0, 0.6}
+
+    # No leak: with /truth stripped the engine gives the same fused streams.
+    real = strip_truth(take, tmp_path / "real.mcap")
+    out2 = tmp_path / "report-real"
+    assert main(["eval", str(real), "--out", str(out2), "--sections", "fusion", "--quiet"]) == 0
+    m2 = json.loads((out2 / "metrics.json").read_text())
+    assert m2["local"]["truth"] == "absent" and m2["global"]["truth"] == "absent"
+    assert "joint_mae_rad" not in m2["local"] and "position_error_m" not in m2["global"]
+    assert m2["global"]["reacquire_jump_m"] == m["global"]["reacquire_jump_m"]
+    fused2 = _fusion_topics(out2 / "fused.mcap")
+    assert not any(t.startswith("/truth") for t in fused2["topics"])
+    for topic in (FUSION_HAND_POSITION, FUSION_HAND_ANGLES, FUSION_HAND_JOINTS):
+        assert [t for t, _ in fused2[topic]] == [t for t, _ in fused[topic]]
+        assert all(a == b for (_, a), (_, b) in zip(fused2[topic], fused[topic], strict=True))
+
+
+def _one_error_line(capsys: pytest.CaptureFixture[str]) -> str:
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("error: "), err
+    return err[0]
+
+
+def test_eval_fusion_without_imus_is_a_clear_error(
+    take: Path, stand_ins: None, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    depth_only = tmp_path / "depth.mcap"
+    with SessionReader(take) as reader, SessionWriter(depth_only) as writer:
+        for sample in reader.samples([DEPTH_IMAGE, DEPTH_INFO], end_ns=None):
+            writer.write(sample.topic, sample.value, sample.log_time_ns)
+    out = tmp_path / "r"
+    assert main(["eval", str(depth_only), "--out", str(out), "--sections", "fusion"]) != 0
+    line = _one_error_line(capsys)
+    assert "/imu/head" in line and "fusion needs" in line
+    assert main(["eval", str(take), "--out", str(out), "--sections", "fusion,bogus"]) != 0
+    assert "unknown section" in _one_error_line(capsys)
+    assert main(["eval", str(take), "--out", str(out), "--sections", "calibration"]) != 0
+    assert "needs --subject" in _one_error_line(capsys)

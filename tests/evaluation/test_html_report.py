@@ -1,0 +1,315 @@
+"""``report.html`` from a constructed ``metrics.json``: every section, embedded plots, no external
+references, escaped text, unavailable sections marked, pass/fail marks right."""
+
+from __future__ import annotations
+
+import base64
+import json
+import re
+import struct
+import zlib
+from html.parser import HTMLParser
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from handctl.errors import HandctlError
+from handctl.evaluation.html_report import (
+    NO_TRUTH,
+    NOT_EVALUATED,
+    RIG_DEFAULTS,
+    SECTION_TITLES,
+    TARGETS,
+    summary_rows,
+    write_html_report,
+)
+
+
+def tiny_png(width: int = 3, height: int = 2) -> bytes:
+    """A valid RGB PNG of the given size (pure zlib, no imaging library)."""
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        body = kind + data
+        return struct.pack(">I", len(data)) + body + struct.pack(">I", zlib.crc32(body))
+
+    raw = b"".join(b"\x00" + bytes([200, 30, 30]) * width for _ in range(height))
+    header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(raw))
+        + chunk(b"IEND", b"")
+    )
+
+
+def stats(mean: float) -> dict[str, float]:
+    return {"mean": mean, "median": 0.8 * mean, "p90": 2.0 * mean}
+
+
+def full_metrics() -> dict[str, Any]:
+    """A metrics.json with every section; every target met except the two marked FAIL."""
+    return {
+        "meta": {
+            "session": "/data/take <b>.mcap",
+            "session_record": {"scenario": "protocol", "subject": "eval-0001", "seed": 11},
+            "subject": "eval-0001",
+            "handctl_version": "0.1.0",
+            "git_revision": "abc123-dirty",
+            "created_utc": "2026-12-12T07:03:56+00:00",
+        },
+        "perception": {
+            "truth": "present",
+            "frames": 360,
+            "joint_error_mm": {
+                "mean": 6.9,
+                "median": 4.7,
+                "per_joint_mean": {f"joint_{i}": float(i) for i in range(23)},
+            },
+            "confidence_auroc": 0.95,
+            "occluded_frames_ambiguous": 1.0,
+            "clear_frames_confident": 0.98,
+            "by_view_state": {
+                "visible": {"hand_found_share": 1.0, "alpha_mean": 0.8},
+                "occluded": {"hand_found_share": 0.7, "alpha_mean": 0.05},
+            },
+            "definitions": {"joint_error_mm": "per-joint Euclidean error <over clear frames>"},
+            "plots": ["plots/confidence.png", "plots/absent.png"],
+        },
+        "calibration": {
+            "truth": "present",
+            "profile": "/subjects/eval-0001/calibration.toml",
+            "steps": ["npose", "camera_imu", "segments", "bones"],
+            "npose_deg": {"head": 1.2, "upper_arm": 3.4, "forearm": 2.0, "max": 3.4},  # FAIL
+            "camera_imu_deg": 0.2,
+            "segments_m": {
+                **{f"l{i}": 0.002 * (-1) ** i for i in range(1, 7)},
+                "mean_abs": 0.002,
+                "max_abs": 0.002,
+                "updates": 1000,
+            },
+            "bones_mm": {"mean_abs": 1.5, "per_bone": {"thumb_1": 1.0, "index_1": -2.0}},
+            "plots": ["plots/segment_convergence.png"],
+        },
+        "glove": {"truth": "present", "mae_rad": {"generic": 0.10, "side": 0.05, "fine": 0.055}},
+        "local": {
+            "truth": "present",
+            "calibration_source": {"segments": "profile", "glove_model": "/s/glove/side.pt"},
+            "joint_mae_rad": {"depth": 0.20, "glove": 0.10, "merged": 0.08},
+            "per_angle": {
+                "angle_names": ["thumb_rot", "index_pip_flex"],
+                "depth": [0.4, 0.3],
+                "merged": [0.1, 0.25],
+            },
+            "mean_angle_dev_rad": {
+                "depth": {"mean": 0.2, "median": 0.1, "var": 0.01},
+                "glove": {"mean": 0.1, "median": 0.1, "var": 0.01},
+                "merged": {"mean": 0.095, "median": 0.1, "var": 0.01},  # 0.95x: FAIL
+            },
+        },
+        "global": {
+            "truth": "present",
+            "position_error_m": {
+                src: {"visible": stats(0.01), "occluded": stats(m)}
+                for src, m in (
+                    ("fused", 0.025),
+                    ("imu_auto", 0.05),
+                    ("imu_manual", 0.15),
+                    ("camera", 0.01),
+                )
+            },
+            "reacquire_jump_m": 0.012,
+        },
+        "timing": {"wall_s": 10.0, "realtime_factor": 6.0},
+    }
+
+
+def write(tmp_path: Path, metrics: dict[str, Any], png: bool = True) -> str:
+    (tmp_path / "plots").mkdir(parents=True, exist_ok=True)
+    if png:
+        (tmp_path / "plots" / "confidence.png").write_bytes(tiny_png())
+        (tmp_path / "plots" / "segment_convergence.png").write_bytes(tiny_png(4, 4))
+    (tmp_path / "metrics.json").write_text(json.dumps(metrics))
+    path = write_html_report(tmp_path)
+    assert path == tmp_path / "report.html"
+    return path.read_text(encoding="utf-8")
+
+
+class _Collector(HTMLParser):
+    """Parses the page strictly enough to find its tags, attributes and text."""
+
+    def __init__(self) -> None:
+        super().__init__(convert_charrefs=True)
+        self.tags: list[tuple[str, dict[str, str | None]]] = []
+        self.text: list[str] = []
+
+    def handle_starttag(self, tag: str, attrs: list[tuple[str, str | None]]) -> None:
+        self.tags.append((tag, dict(attrs)))
+
+    def handle_data(self, data: str) -> None:
+        self.text.append(data)
+
+
+def parse(page: str) -> _Collector:
+    c = _Collector()
+    c.feed(page)
+    c.close()
+    return c
+
+
+def section_html(page: str, name: str) -> str:
+    m = re.search(rf'<section id="sec-{name}">(.*?)</section>', page, re.S)
+    assert m, f"no section {name}"
+    return m.group(1)
+
+
+def test_every_section_and_its_numbers(tmp_path: Path) -> None:
+    page = write(tmp_path, full_metrics())
+    for name, title in SECTION_TITLES.items():
+        body = section_html(page, name)
+        assert title in page
+        assert "Unavailable" not in body, name
+    assert "0.95" in section_html(page, "perception")  # AUROC
+    assert "joint_22" in section_html(page, "perception")  # flattened per-joint table
+    glob = section_html(page, "global")
+    # The nested position errors as one matrix: a row per source and view state.
+    assert "fused / occluded" in glob and "imu_manual / visible" in glob
+    assert ">p90<" in glob
+    assert "1000" in section_html(page, "calibration")
+    # Parallel lists as a table with a row per angle name.
+    local = section_html(page, "local")
+    assert re.search(r"<th>index_pip_flex</th><td[^>]*>0\.3</td><td[^>]*>0\.25</td>", local)
+    header = page.split('<section id="summary">')[0]
+    facts = ("eval-0001", "0.1.0", "abc123-dirty", "2026-12-12T07:03:56", "calibration.toml")
+    for fact in (*facts, "glove model: /s/glove/side.pt"):
+        assert fact in header, fact
+    assert RIG_DEFAULTS not in page  # a subject was given
+
+
+def test_plots_are_embedded_and_nothing_is_external(tmp_path: Path) -> None:
+    page = write(tmp_path, full_metrics())
+    doc = parse(page)
+    srcs = [a["src"] for tag, a in doc.tags if tag == "img"]
+    assert len(srcs) == 2
+    for src in srcs:
+        assert src is not None and src.startswith("data:image/png;base64,")
+    assert base64.b64decode(srcs[0].split(",", 1)[1]) == tiny_png()
+    assert "plots/absent.png is missing" in page
+    assert "http" not in page.lower()
+    assert not [t for t, _ in doc.tags if t in ("script", "link", "iframe", "object")]
+    for _, attrs in doc.tags:
+        for key in ("src", "href"):
+            value = attrs.get(key)
+            assert value is None or value.startswith(("data:", "#")), value
+
+
+def test_values_are_escaped(tmp_path: Path) -> None:
+    metrics = full_metrics()
+    metrics["perception"]["note"] = "<script>alert(1)</script>"
+    metrics["meta"]["subject"] = 'eve"><script>x()</script>'
+    metrics["perception"]["plots"].append('plots/<img src=x onerror="y">.png')
+    page = write(tmp_path, metrics)
+    assert "<script" not in page.lower()
+    assert "&lt;script&gt;alert(1)&lt;/script&gt;" in page
+    assert "&lt;over clear frames&gt;" in page  # definitions too
+    assert "&lt;b&gt;" in page  # the session path in the header
+    assert not [t for t, a in parse(page).tags if t == "img" and "onerror" in a]
+
+
+def test_missing_and_truthless_sections_are_marked(tmp_path: Path) -> None:
+    metrics = {
+        "meta": {"session": "/data/x.mcap", "subject": None},
+        "perception": {"truth": "absent", "frames": 10, "hand_found_share": 0.5},
+        "timing": {"wall_s": 3.0, "realtime_factor": 8.0},
+        "calibration": ["not", "a", "table"],
+    }
+    page = write(tmp_path, metrics, png=False)
+    for name in ("glove", "local", "global"):
+        assert f"Unavailable: {NOT_EVALUATED}" in section_html(page, name)
+    perception = section_html(page, "perception")
+    assert f"Unavailable: {NO_TRUTH}" in perception
+    assert "0.5" in perception  # what needs no truth is still shown
+    assert "&quot;table&quot;" in section_html(page, "calibration")  # raw JSON
+    assert RIG_DEFAULTS in page
+    rows = {r.figure: r for r in summary_rows(metrics)}
+    assert rows["joint error, mean"].status == "n/a"
+    assert rows["joint error, mean"].shown == NO_TRUTH
+    assert rows["fused hand position error, occluded, mean"].shown == NOT_EVALUATED
+    assert rows["real-time factor"].status == "pass"  # timing needs no truth
+
+
+def test_pass_fail_marks(tmp_path: Path) -> None:
+    metrics = full_metrics()
+    rows = summary_rows(metrics)
+    assert len(rows) == len(TARGETS)
+    status = {r.figure: r.status for r in rows}
+    failing = {
+        "N-pose mounting error, upper arm IMU",
+        "merged / min(depth, glove) mean angle deviation (Table 4)",
+    }
+    assert {f for f, s in status.items() if s == "fail"} == failing
+    assert {f for f, s in status.items() if s == "n/a"} == set()
+    by = {r.figure: r for r in rows}
+    assert by["side-tuned / generic joint-angle MAE"].value == pytest.approx(0.5)
+    assert by["merged / min(depth, glove) joint-angle MAE"].value == pytest.approx(0.8)
+    manual = by["IMU-only error, manual / auto-calibrated segments (occluded mean)"]
+    assert manual.value == pytest.approx(3.0) and manual.status == "pass"
+    assert by["fused hand position error, occluded, mean"].shown.startswith("2.50 cm")
+    # A value at the limit meets it; just past the limit flips the mark.
+    at_limit = full_metrics()
+    at_limit["timing"]["realtime_factor"] = 5.0
+    at_limit["calibration"]["camera_imu_deg"] = 0.5
+    by_limit = {r.figure: r.status for r in summary_rows(at_limit)}
+    assert by_limit["real-time factor"] == "pass"
+    assert by_limit["camera-to-IMU rotation error"] == "pass"
+    metrics["global"]["position_error_m"]["fused"]["occluded"]["mean"] = 0.0301
+    metrics["timing"]["realtime_factor"] = 4.9
+    metrics["calibration"]["segments_m"]["max_abs"] = 0.0101
+    by = {r.figure: r.status for r in summary_rows(metrics)}
+    assert by["fused hand position error, occluded, mean"] == "fail"
+    assert by["real-time factor"] == "fail"
+    assert by["segment lengths, largest error"] == "fail"
+    page = write(tmp_path, metrics)
+    summary = page.split('<section id="summary">')[1].split("</section>")[0]
+    assert summary.count("✗ fail") == 5
+    assert summary.count("✓ pass") == len(TARGETS) - 5
+
+
+def test_odd_content_never_breaks_the_page(tmp_path: Path) -> None:
+    metrics = {
+        "meta": "not a table",
+        "perception": {"joint_error_mm": "n/a", "confidence_auroc": None, "plots": "x.png"},
+        "global": {"position_error_m": {"fused": None}, "runs": [{"a": 1}, {"a": 2, "b": [1]}]},
+        "extra": {"deep": {"er": {"still": [1, {"x": 2}]}}},
+    }
+    page = write(tmp_path, metrics, png=False)
+    assert "extra" in page and "still" in page
+    rows = {r.figure: r.status for r in summary_rows(metrics)}
+    assert rows["joint error, mean"] == "n/a" and rows["confidence AUROC"] == "n/a"
+
+
+def test_plots_outside_the_folder_are_not_read(tmp_path: Path) -> None:
+    outside = tmp_path / "secret.png"
+    outside.write_bytes(tiny_png())
+    report = tmp_path / "report"
+    metrics = {"meta": {}, "perception": {"plots": ["../secret.png"]}}
+    page = write(report, metrics, png=False)
+    assert "data:image" not in page and "outside the report folder" in page
+
+
+def test_errors_are_handctl_errors(tmp_path: Path) -> None:
+    with pytest.raises(HandctlError, match=r"metrics\.json"):
+        write_html_report(tmp_path)
+    (tmp_path / "metrics.json").write_text("[1, 2]")
+    with pytest.raises(HandctlError, match="not a JSON object"):
+        write_html_report(tmp_path)
+
+
+def test_sections_kept_from_an_earlier_run_say_so(tmp_path: Path) -> None:
+    metrics = full_metrics()
+    now = {"session": metrics["meta"]["session"], "created_utc": metrics["meta"]["created_utc"]}
+    before = {"session": "/data/older.mcap", "created_utc": "2026-12-01T00:00:00+00:00"}
+    metrics["meta"]["sections"] = {"perception": now, "calibration": before}
+    page = write(tmp_path, metrics)
+    assert "written from" not in section_html(page, "perception")
+    assert "/data/older.mcap" in section_html(page, "calibration")
