@@ -24,10 +24,24 @@ chain predicts by a centimetre or more, which the linear filter turns into lengt
   sees),
 
 with Gaussian priors on every parameter (lengths: the segment prior; corrections: the N-pose
-uncertainty; headings: the IMU heading accuracy) so that combinations the camera cannot see —
-each arm segment's twist about its own axis, the split of the head's camera-to-neck vector into
-l1 and l2 against a head pitch — stay at their prior instead of wandering. The posterior
-standard deviation of each parameter against its prior says how much of it the data observed.
+uncertainty; headings: the IMU heading accuracy) so that combinations the data cannot see stay
+at their prior instead of wandering. The posterior standard deviation of each parameter against
+its prior says how much of it the data observed.
+
+**The elbow hinge.** The wrist positions cannot see the rotation of an arm segment about its own
+long axis (y): it leaves the segment's direction unchanged. The elbow can: it is a 1-DoF hinge
+(:func:`handctl.body.skeleton.elbow_rotation`, ``R_Bu_Bf = Rx(flexion) Ry(-pronation)``), so the
+upper arm's x axis (the flexion axis) stays perpendicular to the forearm's long axis in every
+pose, ``x_Bu · y_Bf = R_Bu_Bf[0, 1] = 0``. With
+
+    R_Bu_Bf(t) = (Rz(δu) R_G_Su(t) R_Bu_Su^T Exp(εu))^T Rz(δf) R_G_Sf(t) R_Bf_Sf^T Exp(εf)
+
+a correction ``εu`` changes this element by ``εu_z cos(flexion) - εu_y sin(flexion)``: over a
+take with varied elbow flexion the hinge fixes the upper arm's twist ``εu_y`` (and the tilt
+``εu_z``); on the forearm it sees ``εf_x, εf_z`` (through the pronation) and the relative heading
+``δf - δu``. The forearm's own twist stays unobservable (it is the pronation itself) and stays at
+its prior. The hinge uses the two arm IMUs only, so every phase of the take serves, the camera
+frames or not (:func:`hinge_times` picks the samples).
 """
 
 from __future__ import annotations
@@ -63,6 +77,30 @@ HEADING_KEYS: tuple[str, ...] = ("upper_arm", "forearm", "trunk")
 _N_LEN = 6
 _N_PARAMS = _N_LEN + 3 * len(MOUNT_KEYS) + len(HEADING_KEYS)
 
+#: σ of one hinge residual ``x_Bu · y_Bf`` (the sine of the forearm axis's departure from the
+#: plane normal to the flexion axis), rad: 1°. What the residual sees: each arm IMU's white
+#: orientation noise (BNO055 0.5° per axis per sample, 0.17° after the 9-sample smoothing; about
+#: 0.25° for the pair), the slow heading random walk between the two IMUs (about 0.4° over a
+#: minute), the two IMUs' time misalignment in fast motion, and for a real arm the elbow's
+#: departure from an ideal hinge. 1° is three to four times the residual left after the fit on
+#: simulated 60 s protocol takes (0.26-0.31° RMS), a margin like the one
+#: :class:`~handctl.calibration.segments.WristNoise` leaves the wrist positions, so neither
+#: term drowns the other. On those takes the upper arm's twist comes out with a posterior σ of
+#: 0.3-0.5° (``observed`` 0.82-0.89): what limits it is its trade-off against the forearm's tilt
+#: and the arm IMUs' relative heading over the flexion range the take covers, not this σ.
+HINGE_STD_DEG = 1.0
+#: Rate of the hinge samples, Hz. The smoothed orientations' noise is independent between
+#: samples 0.1 s apart; faster sampling would mostly repeat the same pose.
+HINGE_RATE_HZ = 10.0
+#: A hinge sample is used only once an arm IMU has turned by this much since the last used one,
+#: deg. It thins out still holds (the N-pose, where the flexion is constant and every sample
+#: repeats one constraint with correlated errors) to a sample or two, without the gyros.
+HINGE_MIN_TURN_DEG = 2.0
+
+
+_X = np.array([1.0, 0.0, 0.0])
+_Y = np.array([0.0, 1.0, 0.0])
+
 
 def _exp(v: FloatArray) -> FloatArray:
     return np.asarray(matrix_from_quaternion(quaternion_from_rotvec(v)))
@@ -93,6 +131,11 @@ class MountRefinement:
         RMS wrist residual of the start and of the solution.
     n_frames : int
         Measurements used.
+    n_hinge : int
+        Elbow-hinge samples used (0: the hinge term was off).
+    hinge_rms_before_deg, hinge_rms_after_deg : float, deg
+        RMS departure of the forearm's long axis from the plane normal to the upper arm's
+        flexion axis, at the start and at the solution (NaN without hinge samples).
     """
 
     lengths: SegmentLengths
@@ -104,6 +147,9 @@ class MountRefinement:
     rms_before_m: float
     rms_after_m: float
     n_frames: int
+    n_hinge: int = 0
+    hinge_rms_before_deg: float = math.nan
+    hinge_rms_after_deg: float = math.nan
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form."""
@@ -117,7 +163,23 @@ class MountRefinement:
             "rms_before_m": self.rms_before_m,
             "rms_after_m": self.rms_after_m,
             "n_frames": self.n_frames,
+            "n_hinge": self.n_hinge,
+            **(
+                {
+                    "hinge_rms_before_deg": self.hinge_rms_before_deg,
+                    "hinge_rms_after_deg": self.hinge_rms_after_deg,
+                }
+                if self.n_hinge
+                else {}
+            ),
         }
+
+
+def _unpack(p: FloatArray) -> tuple[FloatArray, dict[str, FloatArray], dict[str, float]]:
+    eps = {k: p[_N_LEN + 3 * i : _N_LEN + 3 * i + 3] for i, k in enumerate(MOUNT_KEYS)}
+    off = _N_LEN + 3 * len(MOUNT_KEYS)
+    head = {k: float(p[off + i]) for i, k in enumerate(HEADING_KEYS)}
+    return p[:_N_LEN], eps, head
 
 
 class _Chain:
@@ -134,15 +196,8 @@ class _Chain:
         self.R_G_B0 = {loc: R_G_S[loc] @ mounts[loc].T for loc in CHAIN_LOCATIONS}
         self.R_G_Bt0 = R_G_Bt
 
-    @staticmethod
-    def unpack(p: FloatArray) -> tuple[FloatArray, dict[str, FloatArray], dict[str, float]]:
-        eps = {k: p[_N_LEN + 3 * i : _N_LEN + 3 * i + 3] for i, k in enumerate(MOUNT_KEYS)}
-        off = _N_LEN + 3 * len(MOUNT_KEYS)
-        head = {k: float(p[off + i]) for i, k in enumerate(HEADING_KEYS)}
-        return p[:_N_LEN], eps, head
-
     def H(self, p: FloatArray) -> FloatArray:
-        _, eps, head = self.unpack(p)
+        _, eps, head = _unpack(p)
         R_G_Bh = self.R_G_B0["head"] @ _exp(eps["head"])
         R_G_Bu = rotation_z(head["upper_arm"]) @ self.R_G_B0["upper_arm"] @ _exp(eps["upper_arm"])
         R_G_Bf = rotation_z(head["forearm"]) @ self.R_G_B0["forearm"] @ _exp(eps["forearm"])
@@ -151,6 +206,82 @@ class _Chain:
 
     def predict(self, p: FloatArray) -> FloatArray:
         return np.einsum("nij,j->ni", self.H(p), p[:_N_LEN])
+
+
+class _Hinge:
+    """The elbow-hinge residual ``x_Bu · y_Bf`` for parameters p, vectorised over samples."""
+
+    def __init__(
+        self, R_G_Su: FloatArray, R_G_Sf: FloatArray, mounts: Mapping[str, FloatArray]
+    ) -> None:
+        self.R_G_Bu0 = R_G_Su @ mounts["upper_arm"].T
+        self.R_G_Bf0 = R_G_Sf @ mounts["forearm"].T
+
+    def __len__(self) -> int:
+        return int(self.R_G_Bu0.shape[0])
+
+    def residual(self, p: FloatArray) -> FloatArray:
+        _, eps, head = _unpack(p)
+        # x of Bu and y of Bf in G; Exp(ε) acts on the body axis before the frame turns it.
+        x_u = self.R_G_Bu0 @ (_exp(eps["upper_arm"]) @ _X)
+        y_f = self.R_G_Bf0 @ (_exp(eps["forearm"]) @ _Y)
+        x_u = x_u @ rotation_z(head["upper_arm"]).T
+        y_f = y_f @ rotation_z(head["forearm"]).T
+        return np.einsum("ni,ni->n", x_u, y_f)
+
+
+def hinge_times(
+    upper_arm: ImuTrack,
+    forearm: ImuTrack,
+    *,
+    rate_hz: float = HINGE_RATE_HZ,
+    min_turn_deg: float = HINGE_MIN_TURN_DEG,
+) -> np.ndarray:
+    """Host times at which to evaluate the elbow-hinge constraint.
+
+    A grid at ``rate_hz`` over the time both arm IMUs cover, thinned so that a sample is kept
+    only when the upper-arm or the forearm IMU has turned by at least ``min_turn_deg`` since the
+    last kept one: a still hold (the N-pose) contributes one or two samples instead of a
+    run of repeats of the same constraint.
+
+    Parameters
+    ----------
+    upper_arm, forearm : ImuTrack
+        The arm IMUs (orientations as recorded; the caller smooths them if wanted).
+    rate_hz : float, Hz
+    min_turn_deg : float, deg
+        0 keeps the whole grid.
+
+    Returns
+    -------
+    ndarray, shape (M,), int64
+        Host log times, ns, increasing (empty when the tracks do not overlap).
+
+    Raises
+    ------
+    ShapeError
+        A non-positive rate or a negative turn.
+    """
+    if not (rate_hz > 0 and min_turn_deg >= 0):
+        raise ShapeError("hinge rate_hz must be > 0 and min_turn_deg >= 0")
+    t0 = max(int(upper_arm.t_ns[0]), int(forearm.t_ns[0]))
+    t1 = min(int(upper_arm.t_ns[-1]), int(forearm.t_ns[-1]))
+    if t1 <= t0:
+        return np.zeros(0, dtype=np.int64)
+    t = np.arange(t0, t1 + 1, round(1e9 / rate_hz), dtype=np.int64)
+    if min_turn_deg == 0 or t.shape[0] == 0:
+        return t
+    qs = [track.quaternion_at(t) for track in (upper_arm, forearm)]
+    cos_half = math.cos(0.5 * math.radians(min_turn_deg))
+    keep = np.zeros(t.shape[0], dtype=bool)
+    last = 0
+    keep[0] = True
+    for i in range(1, t.shape[0]):
+        # |q_last · q_i| = cos(angle / 2) of the turn between the two samples.
+        if any(abs(float(q[last] @ q[i])) < cos_half for q in qs):
+            keep[i] = True
+            last = i
+    return t[keep]
 
 
 def refine_mounts(
@@ -167,8 +298,13 @@ def refine_mounts(
     heading_std_deg: float = 2.0,
     max_frames: int = 3000,
     smooth_s: float = ORIENTATION_SMOOTHING_S,
+    hinge: bool = True,
+    hinge_std_deg: float = HINGE_STD_DEG,
+    hinge_rate_hz: float = HINGE_RATE_HZ,
+    hinge_min_turn_deg: float = HINGE_MIN_TURN_DEG,
 ) -> MountRefinement:
-    """Refine lengths, mountings and IMU headings jointly from the wrist measurements.
+    """Refine lengths, mountings and IMU headings jointly from the wrist measurements and the
+    elbow hinge.
 
     Parameters
     ----------
@@ -194,6 +330,13 @@ def refine_mounts(
         Use at most this many measurements, evenly spread (keeps the fit fast).
     smooth_s : float, s
         IMU orientation smoothing, as for the measurements.
+    hinge : bool
+        Add the elbow-hinge residuals (see the module docstring); without them the upper arm's
+        twist about its own axis stays at its prior.
+    hinge_std_deg : float, deg
+        σ of one hinge residual (:data:`HINGE_STD_DEG`).
+    hinge_rate_hz, hinge_min_turn_deg : float
+        Hinge sampling (:func:`hinge_times`) over the whole time the arm IMUs cover.
 
     Returns
     -------
@@ -211,8 +354,10 @@ def refine_mounts(
         raise CalibrationError(
             f"mount refinement needs at least 30 wrist measurements, got {n_all}"
         )
-    if not (mount_std_deg > 0 and heading_std_deg > 0 and max_frames >= 30):
-        raise ShapeError("mount_std_deg, heading_std_deg must be > 0 and max_frames >= 30")
+    if not (mount_std_deg > 0 and heading_std_deg > 0 and max_frames >= 30 and hinge_std_deg > 0):
+        raise ShapeError(
+            "mount_std_deg, heading_std_deg, hinge_std_deg must be > 0 and max_frames >= 30"
+        )
     idx = np.unique(np.linspace(0, n_all - 1, min(n_all, max_frames)).round().astype(int))
     m = measurements.select(idx)
     R_B_S = {
@@ -222,10 +367,8 @@ def refine_mounts(
     missing = [loc for loc in CHAIN_LOCATIONS if loc not in imus or loc not in mounts]
     if missing:
         raise CalibrationError(f"mount refinement needs the IMU and mounting of {missing}")
-    R_G_S = {
-        loc: np.asarray(smooth_orientations(imus[loc], smooth_s).rotation_at(m.t_ns))
-        for loc in CHAIN_LOCATIONS
-    }
+    smoothed = {loc: smooth_orientations(imus[loc], smooth_s) for loc in CHAIN_LOCATIONS}
+    R_G_S = {loc: np.asarray(smoothed[loc].rotation_at(m.t_ns)) for loc in CHAIN_LOCATIONS}
     chain = _Chain(
         R_G_S,
         R_B_S,
@@ -233,21 +376,52 @@ def refine_mounts(
         check_rotation_matrix(R_G_Bt, "R_G_Bt", atol=1e-4),
     )
     sigma = np.sqrt(np.diagonal((noise or WristNoise()).covariance(m.alpha_wrist), 0, 1, 2))
+    elbow: _Hinge | None = None
+    if hinge:
+        t_h = hinge_times(
+            smoothed["upper_arm"],
+            smoothed["forearm"],
+            rate_hz=hinge_rate_hz,
+            min_turn_deg=hinge_min_turn_deg,
+        )
+        if t_h.shape[0]:
+            elbow = _Hinge(
+                np.asarray(smoothed["upper_arm"].rotation_at(t_h)),
+                np.asarray(smoothed["forearm"].rotation_at(t_h)),
+                R_B_S,
+            )
+    sigma_hinge = math.radians(hinge_std_deg)
     prior_mean = np.concatenate([prior.mean.as_array(), np.zeros(_N_PARAMS - _N_LEN)])
-    prior_std = np.concatenate([
-        prior.std_m,
-        np.full(3 * len(MOUNT_KEYS), math.radians(mount_std_deg)),
-        np.full(len(HEADING_KEYS), math.radians(heading_std_deg)),
-    ])
+    prior_std = np.concatenate(
+        [
+            prior.std_m,
+            np.full(3 * len(MOUNT_KEYS), math.radians(mount_std_deg)),
+            np.full(len(HEADING_KEYS), math.radians(heading_std_deg)),
+        ]
+    )
 
     def residuals(p: FloatArray) -> FloatArray:
         r = ((chain.predict(p) - m.z_Sc) / sigma).reshape(-1)
-        return np.concatenate([r, (p - prior_mean) / prior_std])
+        parts = [r, (p - prior_mean) / prior_std]
+        if elbow is not None:
+            parts.append(elbow.residual(p) / sigma_hinge)
+        return np.concatenate(parts)
+
+    def hinge_rms_deg(p: FloatArray) -> float:
+        if elbow is None:
+            return math.nan
+        angle = np.arcsin(np.clip(elbow.residual(p), -1.0, 1.0))
+        return math.degrees(float(np.sqrt(np.mean(angle**2))))
 
     p0 = np.concatenate([start.as_array(), np.zeros(_N_PARAMS - _N_LEN)])
     rms_before = float(np.sqrt(np.mean((chain.predict(p0) - m.z_Sc) ** 2)))
     sol = least_squares(
-        residuals, p0, loss="soft_l1", f_scale=3.0, x_scale=prior_std, method="trf",
+        residuals,
+        p0,
+        loss="soft_l1",
+        f_scale=3.0,
+        x_scale=prior_std,
+        method="trf",
         diff_step=1e-6,
     )
     if not sol.success or not np.all(np.isfinite(sol.x)):
@@ -262,7 +436,7 @@ def refine_mounts(
         raise CalibrationError("mount refinement: singular normal equations") from None
     post_std = np.sqrt(np.clip(np.diag(cov), 0.0, None))
     observed = np.clip(1.0 - post_std / prior_std, 0.0, 1.0)
-    lengths, eps, head = chain.unpack(p)
+    lengths, eps, head = _unpack(p)
     # R_G_B = R_G_S R_B_S^T Exp(ε) = R_G_S (Exp(-ε) R_B_S)^T: the corrected mounting.
     new_mounts = {loc: _exp(-eps[loc]) @ R_B_S[loc] for loc in MOUNT_KEYS}
     obs = {"lengths": observed[:_N_LEN]}
@@ -279,4 +453,7 @@ def refine_mounts(
         rms_before_m=rms_before,
         rms_after_m=float(np.sqrt(np.mean((chain.predict(p) - m.z_Sc) ** 2))),
         n_frames=len(m),
+        n_hinge=0 if elbow is None else len(elbow),
+        hinge_rms_before_deg=hinge_rms_deg(p0),
+        hinge_rms_after_deg=hinge_rms_deg(p),
     )

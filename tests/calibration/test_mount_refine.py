@@ -7,18 +7,24 @@ import json
 import numpy as np
 import pytest
 
-from handctl.calibration.mount_refine import refine_mounts
+from handctl.calibration.mount_refine import hinge_times, refine_mounts
 from handctl.calibration.segments import (
     calibrate_segments,
     population_prior,
     segment_measurements,
 )
 from handctl.calibration.streams import ImuTrack
-from handctl.errors import CalibrationError
-from handctl.geometry.quaternions import matrix_from_quaternion, quaternion_from_matrix
-from handctl.geometry.rotations import rotation_angle, rotation_z
+from handctl.errors import CalibrationError, ShapeError
+from handctl.geometry.quaternions import (
+    matrix_from_quaternion,
+    quaternion_from_matrix,
+    quaternion_from_rotvec,
+    quaternion_multiply,
+    rotvec_from_quaternion,
+)
+from handctl.geometry.rotations import rotation_angle, rotation_y, rotation_z
 
-from segment_takes import small_rotation, synthetic_take
+from segment_takes import NS, small_rotation, synthetic_take
 
 HEADINGS_DEG = {"upper_arm": 2.0, "forearm": -1.5}
 
@@ -74,9 +80,78 @@ def test_refinement_removes_mount_and_heading_bias(seed: int) -> None:
 
     for loc in ("upper_arm", "forearm"):
         assert tilt(ref.mounts[loc], s.mounts[loc]) < 0.5 * tilt(mounts[loc], s.mounts[loc]) + 0.3
-        assert ref.observed[loc][1] < 0.1 and ref.observed[loc][0] > 0.5
+        assert ref.observed[loc][0] > 0.5
+    # The elbow hinge observes the upper arm's twist; the forearm's twist (the pronation) stays
+    # at its prior.
+    assert ref.observed["upper_arm"][1] > 0.5 and ref.observed["forearm"][1] < 0.1
+    assert float(rotation_angle(ref.mounts["upper_arm"], s.mounts["upper_arm"])) < np.radians(1.0)
     assert float(rotation_angle(ref.mounts["head"], s.mounts["head"])) < np.radians(3.0)
+    assert ref.n_hinge > 100 and ref.hinge_rms_after_deg < ref.hinge_rms_before_deg
     json.dumps(ref.to_dict())
+
+
+def _with_orientation_noise(imus: dict, std_deg: float, seed: int) -> dict:
+    """The tracks with white rotation-vector noise on each orientation sample (BNO055-like)."""
+    rng = np.random.default_rng(seed)
+    out = {}
+    for loc, tr in imus.items():
+        noise = np.radians(std_deg) * rng.standard_normal((len(tr), 3))
+        q = quaternion_multiply(tr.q_G_S, quaternion_from_rotvec(noise))
+        out[loc] = ImuTrack(loc, tr.topic, tr.t_ns, tr.stamp_ns, q, tr.gyro_S, tr.accel_S)
+    return out
+
+
+def _axial_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> np.ndarray:
+    """Body-frame rotation vector (3,) of ``R_true R_est^T``, deg (y: about the long axis)."""
+    return np.degrees(rotvec_from_quaternion(quaternion_from_matrix(R_true @ R_est.T)))
+
+
+def test_hinge_recovers_the_upper_arms_twist() -> None:
+    s = synthetic_take(3, duration_s=20.0)
+    imus = _with_orientation_noise(s.imus, 0.5, seed=7)
+    mounts = dict(s.mounts)
+    # 4° about the upper arm's own long axis (body y): the wrist cannot see it.
+    mounts["upper_arm"] = rotation_y(np.radians(4.0)) @ s.mounts["upper_arm"]
+    prior = population_prior(1.75, std_m=0.03)
+    m = segment_measurements(s.track, imus, mounts, s.R_Sh_Sc, s.R_G_Bt, lag_s=s.lag_s)
+    args = (m, imus, mounts, s.R_Sh_Sc, s.R_G_Bt, s.lengths, prior)
+    without = refine_mounts(*args, hinge=False)
+    with_hinge = refine_mounts(*args)
+    err_without = _axial_error_deg(without.mounts["upper_arm"], s.mounts["upper_arm"])
+    err_with = _axial_error_deg(with_hinge.mounts["upper_arm"], s.mounts["upper_arm"])
+    assert abs(err_without[1]) > 3.5  # stays where the prior holds it
+    assert without.observed["upper_arm"][1] < 0.05 < 0.7 < with_hinge.observed["upper_arm"][1]
+    # Recovered to within the posterior σ the result claims (the synthetic elbow flexes over
+    # 0.7-1.7 rad only, so the twist trades off a little against the forearm's tilt).
+    post_std_deg = (1.0 - with_hinge.observed["upper_arm"][1]) * 3.0  # prior σ 3°
+    assert abs(err_with[1]) < min(1.0, 2.5 * post_std_deg)
+    assert without.n_hinge == 0 and with_hinge.n_hinge > 100
+    # The hinge residual drops to the orientation noise (0.5° per axis per sample, smoothed).
+    assert with_hinge.hinge_rms_before_deg > 2.0 > 0.5 > with_hinge.hinge_rms_after_deg
+    # The lengths do not suffer.
+    err = np.abs(with_hinge.lengths.as_array() - s.lengths.as_array())
+    assert err.max() < 0.006
+
+
+def test_hinge_times_thin_out_a_still_hold() -> None:
+    s = synthetic_take(4, duration_s=20.0)
+    hold_end = 8 * NS
+    tracks = {}
+    for loc in ("upper_arm", "forearm"):
+        tr = s.imus[loc]
+        q = tr.q_G_S.copy()
+        held = tr.t_ns < hold_end
+        q[held] = q[np.flatnonzero(held)[-1]]  # an N-pose-like hold over the first 8 s
+        tracks[loc] = ImuTrack(loc, tr.topic, tr.t_ns, tr.stamp_ns, q, tr.gyro_S, tr.accel_S)
+    t = hinge_times(tracks["upper_arm"], tracks["forearm"], rate_hz=10.0, min_turn_deg=2.0)
+    assert np.all(np.diff(t) > 0)
+    assert np.count_nonzero(t < hold_end) <= 2
+    moving = np.count_nonzero(t >= hold_end)
+    assert 40 < moving <= 121  # most of the 10 Hz grid while the arm moves
+    full = hinge_times(tracks["upper_arm"], tracks["forearm"], rate_hz=10.0, min_turn_deg=0.0)
+    assert full.shape[0] == 200
+    with pytest.raises(ShapeError):
+        hinge_times(tracks["upper_arm"], tracks["forearm"], rate_hz=0.0)
 
 
 def test_refinement_needs_measurements() -> None:
