@@ -34,6 +34,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from handctl.calibration.apriltag import BoardSpec
 from handctl.errors import ConfigError, ShapeError
 from handctl.geometry.camera import CameraIntrinsics
 
@@ -43,7 +44,6 @@ if TYPE_CHECKING:
 TAG_CELLS = 8
 """A tag36h11 tag is 8 x 8 cells edge to edge of its black border (6 x 6 data bits + border)."""
 
-_DICTIONARY_SIZE = 587
 _INK_ALBEDO = 0.04
 """Reflectance of the printed black relative to the paper white."""
 _BACKING_ALBEDO = 0.55
@@ -80,30 +80,32 @@ class AprilTagBoard:
     thickness_m: float = 0.005
 
     def __post_init__(self) -> None:
-        if self.rows < 1 or self.cols < 1:
-            raise ConfigError(f"a board needs at least one tag, got {self.rows}x{self.cols}")
-        if not self.tag_size_m > 0 or self.gap_m < 0 or self.margin_m < 0:
-            raise ConfigError(
-                "board needs tag_size_m > 0, gap_m >= 0, margin_m >= 0; got "
-                f"{self.tag_size_m}, {self.gap_m}, {self.margin_m}"
-            )
+        _ = self.spec  # validates the grid and the tag ids (ConfigError)
+        if self.margin_m < 0:
+            raise ConfigError(f"board margin_m must be >= 0, got {self.margin_m}")
         if not self.thickness_m > 0:
             raise ConfigError(f"board thickness_m must be > 0, got {self.thickness_m}")
-        last = self.first_id + self.rows * self.cols - 1
-        if self.first_id < 0 or last >= _DICTIONARY_SIZE:
-            raise ConfigError(
-                f"tag ids {self.first_id}..{last} exceed tag36h11's 0..{_DICTIONARY_SIZE - 1}"
-            )
+
+    @property
+    def spec(self) -> BoardSpec:
+        """The board's geometry as calibration describes a printed board."""
+        return BoardSpec(
+            rows=self.rows,
+            cols=self.cols,
+            tag_size_m=self.tag_size_m,
+            gap_m=self.gap_m,
+            first_id=self.first_id,
+        )
 
     @property
     def n_tags(self) -> int:
         """Number of tags."""
-        return self.rows * self.cols
+        return self.spec.n_tags
 
     @property
     def pitch_m(self) -> float:
         """Distance between the corners of neighbouring tags, metres."""
-        return self.tag_size_m + self.gap_m
+        return self.spec.pitch_m
 
     @property
     def grid_size_m(self) -> tuple[float, float]:
@@ -120,29 +122,16 @@ class AprilTagBoard:
 
     def tag_ids(self) -> np.ndarray:
         """Ids of the tags, (n,) int64, row by row from the top-left."""
-        return np.arange(self.first_id, self.first_id + self.n_tags, dtype=np.int64)
+        return self.spec.tag_ids()
 
     def tag_corners_Sp(self) -> np.ndarray:
-        """Corners of every tag's black square in Sp.
-
-        Returns
-        -------
-        (n, 4, 3) float64, metres
-            Per tag in ``detectMarkers`` order: top-left, top-right, bottom-right, bottom-left of
-            the tag as printed; Z = 0.
-        """
-        r, c = np.divmod(np.arange(self.n_tags), self.cols)
-        x0 = c * self.pitch_m
-        y0 = r * self.pitch_m
-        s = self.tag_size_m
-        corners = np.zeros((self.n_tags, 4, 3))
-        corners[:, :, 0] = x0[:, None] + np.array([0.0, s, s, 0.0])
-        corners[:, :, 1] = y0[:, None] + np.array([0.0, 0.0, s, s])
-        return corners
+        """Corners of every tag's black square in Sp, (n, 4, 3) m, in ``detectMarkers`` order
+        (see :meth:`handctl.calibration.apriltag.BoardSpec.tag_corners_Sp`)."""
+        return self.spec.tag_corners_Sp()
 
     def tag_centres_Sp(self) -> np.ndarray:
         """Centres of the tags in Sp, (n, 3) float64, metres."""
-        return self.tag_corners_Sp().mean(axis=1)
+        return self.spec.tag_centres_Sp()
 
     def slab(self) -> tuple[np.ndarray, np.ndarray]:
         """The board's body (paper on its backing plate) as a box in Sp.
