@@ -5,9 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 from handctl.cli.main import main
-from handctl.session.reader import SessionReader
-from handctl.session.topics import is_truth_topic
-from handctl.session.writer import SessionWriter
 
 CALIB_SUBJECT = "calib-ci"
 
@@ -64,18 +61,3 @@ def record_apriltag(path: Path, duration_s: float = 12.0, seed: int = 4) -> Path
         *_SLOW_CAMERA,
         *_NO_ARMS,
     )
-
-
-def strip_truth(src: Path, dst: Path) -> Path:
-    """Copy a take without its ``/truth/*`` topics and ``truth`` metadata record."""
-    with SessionReader(src) as reader, SessionWriter(dst) as writer:
-        for name, record_ in reader.metadata().items():
-            if name != "truth":
-                writer.add_metadata(name, record_)
-        keep = [t for t in reader.topics() if not is_truth_topic(t)]
-        for sample in reader.samples(keep):
-            writer.write(sample.topic, sample.value, sample.log_time_ns)
-    with SessionReader(dst) as check:
-        assert "truth" not in check.metadata()
-        assert not any(is_truth_topic(t) for t in check.topics())
-    return dst

@@ -7,7 +7,6 @@ own pose (``R_G_Sc = R_G_Bh R_Bh_Sc``), not from the measurement matrix under te
 from __future__ import annotations
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -28,9 +27,6 @@ from handctl.geometry.quaternions import (
 )
 from handctl.geometry.rotations import rotation_x, rotation_z
 from handctl.perception.track import DepthTrack
-from handctl.session.reader import SessionReader
-from handctl.session.topics import is_truth_topic
-from handctl.session.writer import SessionWriter
 
 NS = 1_000_000_000
 TRUE_LENGTHS = SegmentLengths(0.112, 0.186, 0.081, 0.193, 0.326, 0.256)
@@ -118,8 +114,9 @@ def synthetic_take(
 
     def body(t: np.ndarray, r: np.random.Generator) -> dict[str, np.ndarray]:
         R_G_Bh = R_G_Bt @ head_rotation(
-            _sines(r, t, head_amp_rad), _sines(r, t, 0.6 * head_amp_rad, 0.3),
-            _sines(r, t, 0.2 * head_amp_rad)
+            _sines(r, t, head_amp_rad),
+            _sines(r, t, 0.6 * head_amp_rad, 0.3),
+            _sines(r, t, 0.2 * head_amp_rad),
         )
         R_G_Bu = R_G_Bt @ upper_arm_rotation(
             _sines(r, t, 0.6, 0.4), _sines(r, t, 0.4, 0.2), _sines(r, t, 0.4)
@@ -166,15 +163,3 @@ def synthetic_take(
         finger_ambiguous=np.zeros((n, 5), dtype=bool),
     )
     return SyntheticTake(imus, track, mounts, R_Sh_Sc, R_G_Bt, lengths, lag_s, wrist)
-
-
-def strip_truth(src: Path, dst: Path) -> Path:
-    """Copy a session without its ``/truth/*`` topics and ``truth`` metadata record."""
-    with SessionReader(src) as reader, SessionWriter(dst) as writer:
-        for name, record in reader.metadata().items():
-            if name != "truth":
-                writer.add_metadata(name, record)
-        keep = [t for t in reader.topics() if not is_truth_topic(t)]
-        for sample in reader.samples(keep):
-            writer.write(sample.topic, sample.value, sample.log_time_ns)
-    return dst

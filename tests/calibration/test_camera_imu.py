@@ -22,9 +22,10 @@ from handctl.geometry import (
     rotation_x,
     rotation_z,
 )
+from handctl.session.strip import strip_truth
 from handctl.sim.subject import Subject
 
-from calib_takes import CALIB_SUBJECT, record_apriltag, strip_truth
+from calib_takes import CALIB_SUBJECT, record_apriltag
 
 
 def _exp(v: np.ndarray) -> np.ndarray:

@@ -23,9 +23,10 @@ from handctl.geometry import (
     quaternion_multiply,
     rotation_angle,
 )
+from handctl.session.strip import strip_truth
 from handctl.sim.subject import Subject
 
-from calib_takes import CALIB_SUBJECT, record_protocol, strip_truth
+from calib_takes import CALIB_SUBJECT, record_protocol
 
 RATE_HZ = 100.0
 

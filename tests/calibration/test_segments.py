@@ -27,8 +27,9 @@ from handctl.calibration.segments import (
     segment_measurements,
 )
 from handctl.errors import CalibrationError, ShapeError
+from handctl.session.strip import strip_truth
 
-from segment_takes import TRUE_LENGTHS, small_rotation, strip_truth, synthetic_take
+from segment_takes import TRUE_LENGTHS, small_rotation, synthetic_take
 
 SEEDS = (0, 1, 2, 3)
 

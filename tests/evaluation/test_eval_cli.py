@@ -19,6 +19,7 @@ from handctl.cli.main import main
 from handctl.config.loader import load_toml
 from handctl.geometry.camera import CameraIntrinsics
 from handctl.session.reader import SessionReader
+from handctl.session.strip import strip_truth
 from handctl.session.topics import DEPTH_IMAGE, DEPTH_INFO, IMU_HEAD, TRUTH_HAND_JOINTS
 from handctl.session.writer import SessionWriter
 
@@ -188,17 +189,11 @@ def test_eval_writes_metrics_config_and_plots(
     assert again["calibration"] == {"kept": True} and again["perception"]["frames"] == 4
 
 
-def _strip_truth(src: Path, dst: Path) -> None:
-    with SessionReader(src) as reader, SessionWriter(dst) as writer:
-        for sample in reader.samples([DEPTH_IMAGE, DEPTH_INFO]):
-            writer.write(sample.topic, sample.value, sample.log_time_ns)
-
-
 def test_eval_without_truth_reports_sensor_figures(
     take: Path, fake: BlobEstimator, tmp_path: Path
 ) -> None:
     real = tmp_path / "real.mcap"
-    _strip_truth(take, real)
+    strip_truth(take, real)
     out = tmp_path / "report"
     assert main(["eval", str(real), "--out", str(out), "--frames", "6", "--quiet"]) == 0
     p = json.loads((out / "metrics.json").read_text())["perception"]
@@ -308,7 +303,7 @@ def test_eval_with_a_tiny_random_weight_model(
 
     # The no-leak check: with every /truth/* topic stripped, the same pipeline still runs.
     real = tmp_path / "real.mcap"
-    _strip_truth(take, real)
+    strip_truth(take, real)
     out2 = tmp_path / "report-real"
     rc = main(
         [
