@@ -41,6 +41,7 @@ from handctl.config.fields import doc_field
 from handctl.errors import ConfigError, HandctlError
 from handctl.glove_model.dataset import GloveData
 from handctl.glove_model.network import GloveNetConfig
+from handctl.optimisation import load_initial_weights, start_optimisation
 
 __all__ = [
     "BASE_PRESETS",
@@ -441,31 +442,27 @@ def train_base(
     torch.manual_seed(config.seed)
     model = build_base(config.network, data.layout, mean, std).to(device)
     if config.init_weights and not resume:
-        p = Path(config.init_weights)
-        try:
-            model.load_state_dict(torch.load(p, map_location=device, weights_only=True))
-        except (OSError, RuntimeError, ValueError) as exc:
-            first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-            raise ConfigError(f"init_weights {p}: {first}") from None
-        say(f"initialised from {p}")
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    steps_per_epoch = -(-train_rows.size // config.batch_size)
-    total_steps = steps_per_epoch * config.epochs
-    if config.max_steps > 0:
-        total_steps = min(total_steps, config.max_steps)
-    epoch0, step = 0, 0
-    if resume:
-        state = torch.load(ckpt_path, map_location=device, weights_only=True)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        epoch0, step = int(state["epoch"]), int(state["step"])
-        say(f"resumed after epoch {epoch0} (step {step})")
-    sched = torch.optim.lr_scheduler.OneCycleLR(
-        opt,
-        max_lr=config.lr,
-        total_steps=max(total_steps, step + 1, 2),
+        load_initial_weights(model, config.init_weights, device)
+        say(f"initialised from {config.init_weights}")
+    run = start_optimisation(
+        model,
+        lr=config.lr,
+        weight_decay=config.weight_decay,
+        n_train=int(train_rows.size),
+        batch_size=config.batch_size,
+        epochs=config.epochs,
+        max_steps=config.max_steps,
         pct_start=0.1,
-        last_epoch=step - 1 if step > 0 else -1,
+        device=device,
+        checkpoint=ckpt_path if resume else None,
+        log=say,
+    )
+    opt, sched, total_steps, epoch0, step = (
+        run.optimizer,
+        run.scheduler,
+        run.total_steps,
+        run.epoch,
+        run.step,
     )
     metrics_path = out_dir / "metrics.jsonl"
     metrics: dict[str, float] = {}
@@ -488,7 +485,7 @@ def train_base(
             train_rows.size, generator=torch.Generator().manual_seed(config.seed * 1000 + epoch)
         ).to(device)
         running, n_run = 0.0, 0
-        for b in range(steps_per_epoch):
+        for b in range(run.steps_per_epoch):
             if step >= total_steps:
                 break
             idx = order[b * config.batch_size : (b + 1) * config.batch_size]
@@ -504,7 +501,7 @@ def train_base(
             n_run += 1
             if progress:
                 progress(float(step), float(total_steps))
-            last_of_epoch = b == steps_per_epoch - 1 or step >= total_steps
+            last_of_epoch = b == run.steps_per_epoch - 1 or step >= total_steps
             if step % config.eval_every == 0 and not last_of_epoch:
                 record(epoch + 1, running / n_run)
         metrics = record(epoch + 1, running / max(n_run, 1))

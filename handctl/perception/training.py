@@ -55,6 +55,7 @@ import numpy as np
 from handctl import __version__
 from handctl.config.fields import doc_field
 from handctl.errors import ConfigError, HandctlError
+from handctl.optimisation import load_initial_weights, start_optimisation
 from handctl.perception.dataset import DataConfig, Samples, build_dataset
 from handctl.perception.network import NetworkConfig
 from handctl.provenance import git_revision
@@ -161,17 +162,6 @@ def _merge(base: dict[str, Any], update: dict[str, Any]) -> None:
             _merge(base[k], v)
         else:
             base[k] = v
-
-
-def _initial_state(path: Path, device: str) -> dict[str, Any]:
-    import torch
-
-    if not path.is_file():
-        raise ConfigError(f"init_weights: no state dict at {path}")
-    try:
-        return torch.load(path, map_location=device, weights_only=True)
-    except (RuntimeError, OSError, ValueError) as exc:
-        raise ConfigError(f"init_weights: cannot read {path} ({exc})") from None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -322,31 +312,27 @@ def train(
     net_cfg = config.model.network()
     model = build_network(net_cfg).to(device)
     if config.init_weights and not resume:
-        try:
-            model.load_state_dict(_initial_state(Path(config.init_weights), device))
-        except RuntimeError as exc:
-            first = str(exc).splitlines()[0]
-            raise ConfigError(f"init_weights {config.init_weights}: {first}") from None
+        load_initial_weights(model, config.init_weights, device)
         say(f"initialised from {config.init_weights}")
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    steps_per_epoch = -(-len(train_set) // config.batch_size)
-    total_steps = steps_per_epoch * config.epochs
-    if config.max_steps > 0:
-        total_steps = min(total_steps, config.max_steps)
-    epoch0, step = 0, 0
-    if resume:
-        state = torch.load(ckpt_path, map_location=device, weights_only=True)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        epoch0, step = int(state["epoch"]), int(state["step"])
-        say(f"resumed after epoch {epoch0} (step {step})")
-    # The schedule is rebuilt at the resumed step, so that a resumed run may extend its epochs.
-    sched = torch.optim.lr_scheduler.OneCycleLR(
-        opt,
-        max_lr=config.lr,
-        total_steps=max(total_steps, step + 1, 2),
+    run = start_optimisation(
+        model,
+        lr=config.lr,
+        weight_decay=config.weight_decay,
+        n_train=len(train_set),
+        batch_size=config.batch_size,
+        epochs=config.epochs,
+        max_steps=config.max_steps,
         pct_start=0.15,
-        last_epoch=step - 1 if step > 0 else -1,
+        device=device,
+        checkpoint=ckpt_path if resume else None,
+        log=say,
+    )
+    opt, sched, total_steps, epoch0, step = (
+        run.optimizer,
+        run.scheduler,
+        run.total_steps,
+        run.epoch,
+        run.step,
     )
 
     crops_all = torch.from_numpy(train_set.crops.astype(np.float32))[:, None]
@@ -363,7 +349,7 @@ def train(
         )
         sums: dict[str, float] = {}
         n_batches = 0
-        for b in range(steps_per_epoch):
+        for b in range(run.steps_per_epoch):
             if step >= total_steps:
                 break
             idx = order[b * config.batch_size : (b + 1) * config.batch_size]
