@@ -18,6 +18,15 @@ from handctl.errors import HandctlError
 __all__ = ["atomic_write_text", "git_revision", "utc_now"]
 
 
+def _read_umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _read_umask()  # read once at import: os.umask can only be read by setting it
+
+
 def git_revision() -> str | None:
     """The git revision of the handctl source tree (with ``-dirty`` when it has local changes),
     or None outside a git checkout."""
@@ -52,6 +61,8 @@ def atomic_write_text(path: str | Path, text: str) -> Path:
     try:
         fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
         try:
+            # mkstemp makes the file private (0600); give it the permissions of a plain open().
+            os.chmod(tmp, 0o666 & ~_UMASK)
             with os.fdopen(fd, "w", encoding="utf-8") as f:
                 f.write(text)
             os.replace(tmp, path)

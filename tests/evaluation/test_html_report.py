@@ -195,7 +195,8 @@ def test_plots_are_embedded_and_nothing_is_external(tmp_path: Path) -> None:
         assert src is not None and src.startswith("data:image/png;base64,")
     assert base64.b64decode(srcs[0].split(",", 1)[1]) == tiny_png()
     assert "plots/absent.png is missing" in page
-    assert "http" not in page.lower()
+    # Base64 data may spell "http" by chance; everything else may not.
+    assert "http" not in re.sub(r"base64,[A-Za-z0-9+/=]+", "", page).lower()
     assert not [t for t, _ in doc.tags if t in ("script", "link", "iframe", "object")]
     for _, attrs in doc.tags:
         for key in ("src", "href"):
