@@ -22,18 +22,35 @@ Every channel reads a capacitance in picofarads. For a pose θ (21 H_G angles, r
    ``flex`` (full slope for flexion, 0.3 for hyperextension, where dorsal skin wrinkles rather
    than compresses), ``linear`` (a spread between neighbouring digits) or ``square`` (a
    centred sensor bent sideways stretches either way).
-2. **Placement**: the glove sits a little proximal or distal on each digit, so each cell along
-   a digit mixes in a fraction of its neighbour's elongation.
-3. **Strain** = pre-strain + elongation / cell length. The pre-strain depends on the glove fit:
-   a hand bigger than the glove stretches every cell at rest, a smaller one leaves it slack.
-4. **Sensor**: slack cells read nothing (a smooth soft-plus knee at zero strain), large strain
-   saturates (``tanh``), and capacitance grows with strain, ``C = C0 (1 + gain · strain)``.
-5. **Cross-talk**: the fabric couples each cell to its grid neighbours.
-6. **Offsets, noise, drift**: per-user offsets, white noise and a slow per-channel random walk.
+2. **Placement along the digit**: the glove slides proximal or distal on each digit, and its
+   cells do not all slide alike (the knitted fabric stretches unevenly between the knuckles),
+   so each cell along a digit sits off its joint by its own amount and mixes in that fraction
+   of its neighbour's elongation.
+3. **Twist about the digit**: the glove rotates about each finger differently on each user, so
+   the cells leave the dorsal midline: a cell mixes in part of the skin elongation of the
+   neighbouring column it has moved towards, and one over the MCP knuckle is stretched
+   linearly by sideways bending (abduction), ``arm · sin ψ``, which a centred cell only feels
+   to second order.
+4. **Strain** = pre-strain + elongation / cell length. The pre-strain depends on the glove fit:
+   a digit thicker than the glove's stretches its cells at rest, a thinner one leaves them
+   slack, and the girth mismatch is not uniform along a digit (knuckles, phalanges and the
+   palm differ from the glove's pattern by different amounts from user to user), so each
+   cell has its own pre-strain, which sets where on its nonlinear curve it works.
+5. **Sensor**: slack cells read nothing (a smooth soft-plus knee at zero strain), large strain
+   saturates (``s_c tanh(strain / s_c)``, with a per-user, per-channel saturation strain
+   ``s_c``: how tightly the glove presses a cell against the skin and how far its fabric is
+   pre-tensioned change where the curve bends), and capacitance grows with strain,
+   ``C = C0 (1 + gain · strain)``, with a per-channel gain (skin contact, fabric tension).
+6. **Cross-talk**: the fabric and the traces couple each cell to its grid neighbours, by an
+   amount that depends on the user (how tightly the glove is stretched across the hand) and
+   on the cell (trace routing, how well the cell is shielded).
+7. **Offsets, noise, drift**: per-user offsets, white noise and a slow per-channel random walk.
 
-Every per-user quantity comes from a :class:`GloveFit`, drawn once per subject, so a generic
-pose model fitted on many users meets a real domain gap on a new one (the gap the paper closes
-by side-tuning), while each user's mapping stays smooth and learnable.
+Every per-user quantity comes from a :class:`GloveFit`, drawn once per subject. The spreads of
+:func:`draw_glove_fit` are wide on purpose: a generic pose model fitted on many users meets a
+real domain gap on a new one (the paper's generic model erred by 0.361 rad on a new user, and
+side-tuning closed much of it), while each user's own mapping stays smooth, monotone in every
+flexion and learnable from that user's data.
 """
 
 from __future__ import annotations
@@ -422,9 +439,29 @@ _DIGIT_COLUMNS: tuple[tuple[int, np.ndarray], ...] = tuple(
 # for flexion, 0.3 for hyperextension, with a knee of width w.
 _FLEX_KNEE_RAD = 0.1
 _SLACK_KNEE = 0.015  # strain width of the soft-plus knee where a slack cell starts to read
-_SATURATION_STRAIN = 0.8  # strain scale of the tanh saturation
-_NOMINAL_PRESTRAIN = 0.04  # pre-strain of every cell on a hand that fits the glove exactly
+_SATURATION_STRAIN = 0.8  # median strain scale of the tanh saturation
+# Pre-strain of every cell on a hand that fits the glove exactly: a stretch glove is worn
+# pre-tensioned, so that digits somewhat thinner than the glove's still keep their cells taut.
+_NOMINAL_PRESTRAIN = 0.1
 _FIT_PRESTRAIN_SLOPE = 1.0  # extra pre-strain per unit of relative oversize of the digit
+_MAX_SHIFT = 0.9  # largest placement shift of a cell, fraction of the cell spacing
+_TWIST_MIX = 1.2  # share of the neighbouring column's elongation per unit of sin(twist)
+_MAX_TWIST_MIX = 0.5
+_TWIST_ABD_ARM_MM = 10.0  # dorsal arm of the MCP knuckle that abduction stretches when twisted
+_MAX_CROSSTALK = 0.45  # per channel, below the GloveFit bound of 0.5
+
+# Between-user spreads of draw_glove_fit (standard deviations; "LOG" ones of the logarithm).
+_GIRTH_SD = 0.14
+_DIGIT_GAIN_LOG_SD = 0.4
+_PLACEMENT_SD = 0.5
+_CELL_SHIFT_SD = 0.25
+_TWIST_SD_RAD = 0.35
+_PRESTRAIN_SD = 0.04
+_SATURATION_LOG_SD = 0.5
+_GAIN_LOG_SD = 0.3
+_OFFSET_SD_PF = 7.0
+_CROSSTALK_RANGE = (0.05, 0.35)
+_CROSSTALK_LOG_SD = 0.4
 
 
 @dataclass(frozen=True, eq=False)
@@ -445,14 +482,27 @@ class GloveFit:
     placement_shift : (5,) float
         Per digit, where the glove sits along it, as a fraction of the spacing of its cells:
         > 0 distal (each cell mixes in that fraction of its distal neighbour), < 0 proximal.
+    cell_shift : (44,) float
+        Per channel, how much further its cell slid than the digit's glove as a whole, same
+        unit (only cells along a digit use it; the fabric stretches unevenly).
+    twist_rad : (5,) float
+        Per digit, rotation of the glove about the digit's long axis, rad, > 0 towards the
+        ulnar side (the cells leave the dorsal midline, see the module docstring).
     prestrain_jitter : (44,) float
-        Per channel, extra pre-strain from wrinkles and seams, dimensionless.
+        Per channel, extra pre-strain from the non-uniform girth mismatch, wrinkles and seams,
+        dimensionless.
+    saturation_strain : (44,) float
+        Per channel, the strain scale of the sensor's saturation, dimensionless (smaller:
+        the response flattens earlier).
     channel_gain : (44,) float
         Per channel, multiplicative sensitivity (contact with the skin, fabric tension).
     channel_offset_pF : (44,) float
         Per channel, additive reading offset, pF.
     crosstalk : float
-        Fraction of the neighbours' mean capacitance change a cell picks up.
+        The user's cross-talk level: the fraction of the neighbours' mean capacitance change a
+        typical cell picks up.
+    crosstalk_scale : (44,) float
+        Per channel, its cross-talk relative to ``crosstalk`` (trace routing, shielding).
     """
 
     hand_length_m: float
@@ -460,19 +510,27 @@ class GloveFit:
     digit_fit: np.ndarray
     arm_scale: np.ndarray
     placement_shift: np.ndarray
+    cell_shift: np.ndarray
+    twist_rad: np.ndarray
     prestrain_jitter: np.ndarray
+    saturation_strain: np.ndarray
     channel_gain: np.ndarray
     channel_offset_pF: np.ndarray
     crosstalk: float
+    crosstalk_scale: np.ndarray
 
     def __post_init__(self) -> None:
         sizes = {
             "digit_fit": 5,
             "arm_scale": 5,
             "placement_shift": 5,
+            "cell_shift": N_CHANNELS,
+            "twist_rad": 5,
             "prestrain_jitter": N_CHANNELS,
+            "saturation_strain": N_CHANNELS,
             "channel_gain": N_CHANNELS,
             "channel_offset_pF": N_CHANNELS,
+            "crosstalk_scale": N_CHANNELS,
         }
         for name, n in sizes.items():
             a = np.array(getattr(self, name), dtype=float)
@@ -482,8 +540,11 @@ class GloveFit:
             object.__setattr__(self, name, a)
         if np.any(self.arm_scale <= 0) or np.any(self.digit_fit <= 0):
             raise ShapeError("GloveFit.arm_scale and digit_fit must be positive")
-        if np.any(self.channel_gain <= 0):
-            raise ShapeError("GloveFit.channel_gain must be positive")
+        for name in ("channel_gain", "saturation_strain"):
+            if np.any(getattr(self, name) <= 0):
+                raise ShapeError(f"GloveFit.{name} must be positive")
+        if np.any(self.crosstalk_scale < 0) or np.any(np.abs(self.twist_rad) >= math.pi / 2):
+            raise ShapeError("GloveFit.crosstalk_scale must be >= 0 and |twist_rad| < pi/2")
         if not 0.0 <= self.crosstalk < 0.5:
             raise ShapeError(f"GloveFit.crosstalk must be in [0, 0.5), got {self.crosstalk}")
 
@@ -509,6 +570,16 @@ class GloveFit:
         return cls(**{f.name: d[f.name] for f in fields(cls)})  # type: ignore[arg-type]
 
 
+_CHANNEL_DIGIT = np.array(
+    [FINGERS.index(c.digit) if c.digit is not None else -1 for c in GLOVE_LAYOUT]
+)
+
+
+def _per_channel(per_digit: np.ndarray, other: float) -> np.ndarray:
+    """(44,) each channel's digit's value of ``per_digit`` (5,), ``other`` for cells of none."""
+    return np.where(_CHANNEL_DIGIT >= 0, per_digit[_CHANNEL_DIGIT], other)
+
+
 _MEAN_BONES = hand_shape_from_anthropometry(GLOVE_HAND_LENGTH_M).bone_lengths_m.sum(axis=1)
 
 
@@ -531,22 +602,61 @@ def draw_glove_fit(
     Returns
     -------
     GloveFit
+
+    Notes
+    -----
+    The spreads (module constants ``_*_SD``) and their physical reasons, for a one-size glove:
+
+    - girth factor per digit, σ 14 % (clipped to ±25 %): finger circumference varies a lot at
+      a given length; it sets the digit's pre-strain, i.e. where its cells work on their curve;
+    - placement along each digit: -3 cell spacings per unit of relative digit length (the
+      cells are cut for the glove's joints) plus σ 0.5 spacing, and σ 0.25 more per cell;
+    - twist about each digit, σ 0.35 rad: the glove rotates as it is pulled on;
+    - per-cell pre-strain, σ 0.04: the girth mismatch differs along the digit;
+    - saturation strain, log-σ 0.5 about 0.8: pressure against the skin and pre-tension;
+    - gain, log-σ 0.4 per digit (how firmly the glove finger presses its cells on) and 0.3 per
+      channel (skin contact of each cell);
+    - offset σ 7 pF: the rest capacitance depends on how the glove lies and on the leads;
+    - cross-talk level U(0.05, 0.35) per user, log-σ 0.4 per channel.
+
+    With these a network trained on 250 such users errs by about 0.22 rad on a new one
+    (``docs/glove_model.md``), while one trained on the user's own true angles errs by
+    0.04-0.08 rad.
     """
     if not 0.05 < glove_hand_length_m < 0.5:
         raise ConfigError(f"glove_hand_length_m must be in metres, got {glove_hand_length_m}")
     hand_length = hand.hand_length_m
     arm_scale = hand.bone_lengths_m.sum(axis=1) / _MEAN_BONES
-    girth = 1.0 + 0.03 * rng.standard_normal(5)
+    # Digit length relative to the glove's finger: a longer digit leaves the cells (cut for
+    # the glove's own joints) proximal of its joints, a shorter one bunches them distal.
+    digit_over_glove = arm_scale * (GLOVE_HAND_LENGTH_M / glove_hand_length_m)
+    # Girth is not length: a digit can be thick or slender for its length.
+    girth = np.clip(1.0 + _GIRTH_SD * rng.standard_normal(5), 0.75, 1.25)
+    placement = -3.0 * (digit_over_glove - 1.0) + _PLACEMENT_SD * rng.standard_normal(5)
+    # A glove finger that fits loosely presses all its cells less firmly against the skin.
+    digit_gain = _per_channel(_DIGIT_GAIN_LOG_SD * rng.standard_normal(5), 0.0)
     return GloveFit(
         hand_length_m=hand_length,
         glove_hand_length_m=glove_hand_length_m,
         digit_fit=(hand_length / glove_hand_length_m) * girth,
         arm_scale=arm_scale,
-        placement_shift=np.clip(0.25 * rng.standard_normal(5), -0.6, 0.6),
-        prestrain_jitter=0.015 * rng.standard_normal(N_CHANNELS),
-        channel_gain=np.clip(1.0 + 0.12 * rng.standard_normal(N_CHANNELS), 0.6, 1.4),
-        channel_offset_pF=1.5 * rng.standard_normal(N_CHANNELS),
-        crosstalk=float(rng.uniform(0.03, 0.12)),
+        placement_shift=np.clip(placement, -_MAX_SHIFT, _MAX_SHIFT),
+        cell_shift=_CELL_SHIFT_SD * rng.standard_normal(N_CHANNELS),
+        twist_rad=np.clip(_TWIST_SD_RAD * rng.standard_normal(5), -0.7, 0.7),
+        prestrain_jitter=_PRESTRAIN_SD * rng.standard_normal(N_CHANNELS),
+        saturation_strain=np.clip(
+            _SATURATION_STRAIN * np.exp(_SATURATION_LOG_SD * rng.standard_normal(N_CHANNELS)),
+            0.3,
+            2.0,
+        ),
+        channel_gain=np.clip(
+            np.exp(digit_gain + _GAIN_LOG_SD * rng.standard_normal(N_CHANNELS)), 0.4, 2.2
+        ),
+        channel_offset_pF=_OFFSET_SD_PF * rng.standard_normal(N_CHANNELS),
+        crosstalk=float(rng.uniform(*_CROSSTALK_RANGE)),
+        crosstalk_scale=np.clip(
+            np.exp(_CROSSTALK_LOG_SD * rng.standard_normal(N_CHANNELS)), 0.3, 2.5
+        ),
     )
 
 
@@ -595,9 +705,6 @@ _OWNER_MATRIX = np.zeros((N_CHANNELS, _COMBO.shape[0]))
 _OWNER_MATRIX[_TERM_OWNER, np.arange(_COMBO.shape[0])] = 1.0
 _LENGTH = np.array([c.length_m for c in GLOVE_LAYOUT])
 _C0 = np.array([c.c0_pF for c in GLOVE_LAYOUT])
-_CHANNEL_DIGIT = np.array(
-    [FINGERS.index(c.digit) if c.digit is not None else -1 for c in GLOVE_LAYOUT]
-)
 
 
 def _shape_terms(x: np.ndarray) -> np.ndarray:
@@ -607,18 +714,53 @@ def _shape_terms(x: np.ndarray) -> np.ndarray:
     return np.where(_MODE == 0, flex, np.where(_MODE == 1, x, 0.5 * x * x))
 
 
-def _placement_matrix(shift: np.ndarray) -> np.ndarray:
-    """(44, 44) mixing of each cell's elongation with its neighbour along the same digit."""
+def _placement_matrix(digit_shift: np.ndarray, cell_shift: np.ndarray) -> np.ndarray:
+    """(44, 44) mixing of each cell's elongation with its neighbour along the same digit.
+
+    A cell's shift is its digit's plus its own, clipped to :data:`_MAX_SHIFT`; > 0 mixes in
+    the distal neighbour, < 0 the proximal one (none at the ends of the column).
+    """
     mix = np.eye(N_CHANNELS)
     for d, idx in _DIGIT_COLUMNS:
-        s = float(shift[d])
-        step = 1 if s > 0 else -1
         for k, ci in enumerate(idx):
-            nb = k + step
+            s = float(np.clip(digit_shift[d] + cell_shift[ci], -_MAX_SHIFT, _MAX_SHIFT))
+            nb = k + (1 if s > 0 else -1)
             if 0 <= nb < len(idx) and s != 0.0:
                 mix[ci, ci] = 1.0 - abs(s)
                 mix[ci, idx[nb]] = abs(s)
     return mix
+
+
+_CELL_OF = {(int(r), int(c)): i for i, (r, c) in enumerate(_GRID_INDEX)}
+
+
+def _twist_matrix(twist_rad: np.ndarray) -> np.ndarray:
+    """(44, 44) mixing of each digit cell's elongation with the cell beside it.
+
+    A glove twisted by ψ about a digit moves its cells towards the neighbouring column on
+    that side (ulnar for ψ > 0), so they mix in ``min(0.5, 1.2 |sin ψ|)`` of its elongation.
+    """
+    mix = np.eye(N_CHANNELS)
+    for d, idx in _DIGIT_COLUMNS:
+        share = min(_MAX_TWIST_MIX, _TWIST_MIX * abs(math.sin(float(twist_rad[d]))))
+        step = 1 if twist_rad[d] > 0 else -1
+        for ci in idx:
+            j = _CELL_OF.get((int(_GRID_INDEX[ci, 0]), int(_GRID_INDEX[ci, 1]) + step))
+            if j is not None and share > 0.0:
+                mix[ci, ci] = 1.0 - share
+                mix[ci, j] = share
+    return mix
+
+
+def _twist_abduction(twist_rad: np.ndarray, arm_scale: np.ndarray) -> np.ndarray:
+    """(44, 21) linear elongation, m/rad, of the MCP cells by abduction of a twisted glove."""
+    out = np.zeros((N_CHANNELS, N_ANGLES))
+    for f in _FINGER_COL:
+        d = FINGERS.index(f)
+        out[CHANNEL_INDEX[f"{f}_mcp"], ANGLE_INDEX[f"{f}_mcp_abd"]] = (
+            math.sin(float(twist_rad[d])) * _TWIST_ABD_ARM_MM * 1e-3 * float(arm_scale[d])
+        )
+    return out
 
 
 class GloveModel:
@@ -652,8 +794,11 @@ class GloveModel:
         )
         """(44,) strain of each cell with the hand open and flat, dimensionless."""
         self._term_arm = _ARM * fit.arm_scale[_TERM_DIGIT]
-        self._elongation_mix = _placement_matrix(fit.placement_shift) @ _OWNER_MATRIX
-        self._crosstalk = np.eye(N_CHANNELS) + fit.crosstalk * _NEIGHBOURS
+        along = _placement_matrix(fit.placement_shift, fit.cell_shift)
+        self._elongation_mix = _twist_matrix(fit.twist_rad) @ along @ _OWNER_MATRIX
+        self._twist_abd = _twist_abduction(fit.twist_rad, fit.arm_scale)
+        coupling = np.minimum(fit.crosstalk * fit.crosstalk_scale, _MAX_CROSSTALK)
+        self._crosstalk = np.eye(N_CHANNELS) + coupling[:, None] * _NEIGHBOURS
 
     @classmethod
     def for_subject(
@@ -696,6 +841,9 @@ class GloveModel:
             d["channel_offset_pF"] = fit.channel_offset_pF + 0.3 * donning_rng.standard_normal(
                 N_CHANNELS
             )
+            d["twist_rad"] = np.clip(
+                fit.twist_rad + 0.03 * donning_rng.standard_normal(5), -0.7, 0.7
+            )
             fit = GloveFit.from_dict(d)
         return cls(fit, GloveNoise() if noise is None else noise, noise_rng)
 
@@ -723,10 +871,11 @@ class GloveModel:
         if not np.all(np.isfinite(a)):
             raise ShapeError("angles must be finite")
         elongation_terms = self._term_arm * _shape_terms(a @ _COMBO.T)
-        elongation = elongation_terms @ self._elongation_mix.T
+        elongation = elongation_terms @ self._elongation_mix.T + a @ self._twist_abd.T
         strain = self.prestrain + elongation / _LENGTH
         taut = _SLACK_KNEE * np.logaddexp(0.0, strain / _SLACK_KNEE)
-        sensed = _SATURATION_STRAIN * np.tanh(taut / _SATURATION_STRAIN)
+        sat = self.fit.saturation_strain
+        sensed = sat * np.tanh(taut / sat)
         change = _C0 * self.fit.channel_gain * sensed
         return _C0 + change @ self._crosstalk.T + self.fit.channel_offset_pF
 

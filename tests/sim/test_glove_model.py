@@ -76,7 +76,7 @@ def test_readings_shape_dtype_and_units() -> None:
     assert r.shape == (200, 44) and r.dtype == np.float32
     assert np.all(np.isfinite(r))
     # Capacitances of tens of pF, changing by several pF over the range of motion.
-    assert r.min() > 10.0 and r.max() < 120.0
+    assert r.min() > 10.0 and r.max() < 200.0
     assert np.median(r.max(axis=0) - r.min(axis=0)) > 5.0
 
 
@@ -99,11 +99,23 @@ def test_response_is_smooth_monotone_in_flexion_and_local() -> None:
 
 
 def test_users_differ_at_rest_and_bigger_hands_stretch_more() -> None:
-    rng = np.random.default_rng(3)
+    # The same draw of the random part of the fit (gains, girth, ...) for both hands, the glove
+    # centred on the joints and a linear sensor (no saturation, no cross-talk): the per-user
+    # spread, where the cells sit and the saturation (a pre-stretched cell has less range left)
+    # would hide the effect of size on the elongation.
     small_hand = hand_shape_from_anthropometry(0.17)
     big_hand = hand_shape_from_anthropometry(0.21)
-    small = GloveModel.for_subject(draw_glove_fit(small_hand, rng), rng, redon=False)
-    big = GloveModel.for_subject(draw_glove_fit(big_hand, rng), rng, redon=False)
+
+    def linear_glove(hand: object) -> GloveModel:
+        d = draw_glove_fit(hand, np.random.default_rng(3)).as_dict()  # type: ignore[arg-type]
+        d["saturation_strain"] = [50.0] * N_CHANNELS
+        d["crosstalk"] = 0.0
+        for key in ("placement_shift", "cell_shift", "twist_rad"):
+            d[key] = [0.0] * len(d[key])  # type: ignore[arg-type]
+        return GloveModel.for_subject(GloveFit.from_dict(d), np.random.default_rng(4), redon=False)
+
+    small, big = linear_glove(small_hand), linear_glove(big_hand)
+    assert not np.array_equal(small.rest_capacitance_pF, big.rest_capacitance_pF)
     assert small.fit.fit_ratio < 1.0 < big.fit.fit_ratio
     assert np.mean(big.prestrain) > np.mean(small.prestrain) + 0.1
     flexed = np.zeros(N_ANGLES)
@@ -180,7 +192,7 @@ def test_generic_model_has_a_domain_gap_that_a_personal_model_closes() -> None:
     mean, std = x.mean(axis=0), x.std(axis=0)
     generic = _ridge(_features(x, mean, std), y)
 
-    generic_err, personal_err = [], []
+    generic_err, personal_err, redonned_err = [], [], []
     for u in range(3):
         user = _user(5000 + u)
         a_train, a_test = sample_angles(rng, SAMPLES_PER_USER), sample_angles(rng, SAMPLES_PER_USER)
@@ -190,11 +202,20 @@ def test_generic_model_has_a_domain_gap_that_a_personal_model_closes() -> None:
         personal = _ridge(_features(x_train, m_u, s_u), a_train)
         generic_err.append(np.abs(_features(x_test, mean, std) @ generic - a_test).mean())
         personal_err.append(np.abs(_features(x_test, m_u, s_u) @ personal - a_test).mean())
+        # The same user in a later session: the glove taken off and put on again.
+        again = GloveModel.for_subject(user.fit, np.random.default_rng(6000 + u))
+        x_again = again.readings(a_test).astype(float)
+        redonned_err.append(np.abs(_features(x_again, m_u, s_u) @ personal - a_test).mean())
     g, p = float(np.mean(generic_err)), float(np.mean(personal_err))
-    print(f"glove domain gap: generic MAE {g:.3f} rad, personal MAE {p:.3f} rad, ratio {g / p:.1f}")
-    assert g >= 1.4 * p  # a real domain gap on a new user...
+    r = float(np.mean(redonned_err))
+    print(
+        f"glove domain gap: generic MAE {g:.3f} rad, personal MAE {p:.3f} rad "
+        f"(after re-donning {r:.3f}), ratio {g / p:.1f}"
+    )
+    assert g >= 3.0 * p  # a large domain gap on a new user...
     assert p < 0.08  # ...while each user's mapping stays learnable (mean error < 4.6°)
-    assert g < 0.5  # and the generic model still carries information (ranges span ~1.3 rad)
+    assert r < 0.12  # and it is the user's: it carries over to the next session
+    assert r < 0.5 * g
 
 
 def test_for_subject_uses_the_subjects_fit() -> None:
