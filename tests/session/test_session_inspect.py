@@ -62,6 +62,7 @@ def test_topic_helpers() -> None:
     assert not any(topics.is_truth_topic(t) for t in topics.IMU_TOPICS.values())
     assert not topics.is_truth_topic(topics.DEPTH_IMAGE)
     standard = [v for k, v in vars(topics).items() if k.isupper() and isinstance(v, str)]
-    assert all(topics.is_valid_topic(t) for t in standard if t != topics.TRUTH_PREFIX)
+    prefixes = (topics.TRUTH_PREFIX, topics.FUSION_PREFIX)
+    assert all(topics.is_valid_topic(t) for t in standard if t not in prefixes)
     for bad in ("imu/head", "/imu/", "/imu//head", "/1imu", "/imu head", ""):
         assert not topics.is_valid_topic(bad), bad
