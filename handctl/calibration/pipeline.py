@@ -121,6 +121,7 @@ class _Context:
         self.every = every
         self.results: dict[str, Any] = {}
         self._tracks: dict[Path, Any] = {}
+        self._imus: dict[Path, Any] = {}
         self._board: dict[Path, bool] = {}
 
     def board(self, path: Path) -> bool:
@@ -144,6 +145,14 @@ class _Context:
                 f"on {IMU_BOARD} and colour images)"
             )
         return chosen
+
+    def imus(self, path: Path, purpose: str) -> Any:
+        """The body IMU tracks of a take, read once per run."""
+        from handctl.calibration.streams import load_imu_tracks
+
+        if path not in self._imus:
+            self._imus[path] = load_imu_tracks(path, purpose=purpose)
+        return self._imus[path]
 
     def track(self, path: Path) -> Any:
         if path not in self._tracks:
@@ -184,14 +193,14 @@ def _concat_tracks(tracks: list[Any]) -> Any:
 # -- the steps ------------------------------------------------------------------------------------
 def _run_npose(ctx: _Context, mixed: bool) -> tuple[dict[str, Any], str]:
     from handctl.calibration.npose import calibrate_npose
-    from handctl.calibration.streams import load_imu_tracks, trunk_rotation
+    from handctl.calibration.streams import trunk_rotation
 
     best: tuple[float, Any, Path] | None = None
     errors: list[str] = []
     for path in ctx.body_sessions("npose", mixed=mixed):
         try:
             result = calibrate_npose(
-                load_imu_tracks(path, purpose="the N-pose"), trunk_rotation(path)
+                ctx.imus(path, "the N-pose"), trunk_rotation(path)
             )
         except CalibrationError as exc:
             errors.append(str(exc))
@@ -237,7 +246,7 @@ def _run_segments(
         prior_from_session,
         segment_measurements,
     )
-    from handctl.calibration.streams import load_imu_tracks, trunk_rotation
+    from handctl.calibration.streams import trunk_rotation
 
     try:
         npose, cam = ctx.npose(), ctx.camera_imu()
@@ -250,7 +259,7 @@ def _run_segments(
     lags: dict[str, float] = {}
     inputs: list[tuple[SegmentMeasurements, Any, np.ndarray]] = []
     for path in paths:
-        imus = load_imu_tracks(path, purpose="the segment filter")
+        imus = ctx.imus(path, "the segment filter")
         R_G_Bt = trunk_rotation(path)
         m = segment_measurements(ctx.track(path), imus, npose.R_B_S, cam.R_Sh_Sc, R_G_Bt)
         lags[path.name] = float(m.lag_s)
@@ -439,10 +448,18 @@ def _run_steps(
         if name == "npose":
             tables[name], line = _run_npose(ctx, mixed)
         elif name == "camera_imu" and board is not None:
-            # Depth poses first, while the board views are still being read.
+            # Depth poses first, while the board views are still being read; leave the board
+            # thread a core (torch would otherwise spread over all of them and both slow down).
+            import torch
+
             t_track = time.perf_counter()
-            for path in ctx.body_sessions("segments", mixed=mixed):
-                ctx.track(path)
+            threads = torch.get_num_threads()
+            torch.set_num_threads(max(1, threads - 1))
+            try:
+                for path in ctx.body_sessions("segments", mixed=mixed):
+                    ctx.track(path)
+            finally:
+                torch.set_num_threads(threads)
             run.timings_s["depth_poses"] = time.perf_counter() - t_track
             tables[name], line, elapsed = board.result()
             run.timings_s[name] = elapsed
