@@ -199,9 +199,7 @@ def _run_npose(ctx: _Context, mixed: bool) -> tuple[dict[str, Any], str]:
     errors: list[str] = []
     for path in ctx.body_sessions("npose", mixed=mixed):
         try:
-            result = calibrate_npose(
-                ctx.imus(path, "the N-pose"), trunk_rotation(path)
-            )
+            result = calibrate_npose(ctx.imus(path, "the N-pose"), trunk_rotation(path))
         except CalibrationError as exc:
             errors.append(str(exc))
             continue

@@ -77,8 +77,9 @@ GATE_CHI2_3DOF_999 = 16.266236196238129
 # above the eyes and 1.5 cm in front of the forehead, neck joint midway between chin and
 # shoulder heights, shoulder joint centre 2 % H below the acromion and 15 % of the half
 # shoulder width medial of it. Population knowledge, not the subject's: a prior only.
-_POPULATION_SLOPE = np.array([0.5 * 0.85 * 0.130, 0.936 - 0.844, 0.844 - 0.798, 0.85 * 0.1295,
-                              0.186, 0.146])
+_POPULATION_SLOPE = np.array(
+    [0.5 * 0.85 * 0.130, 0.936 - 0.844, 0.844 - 0.798, 0.85 * 0.1295, 0.186, 0.146]
+)
 _POPULATION_OFFSET_M = np.array([0.015, 0.025, 0.0, 0.0, 0.0, 0.0])
 
 
@@ -323,7 +324,11 @@ class SegmentMeasurements:
         """The measurements where ``mask`` (bool (N,) or indices) holds."""
         idx = np.asarray(mask)
         return SegmentMeasurements(
-            self.t_ns[idx], self.z_Sc[idx], self.H[idx], self.alpha_wrist[idx], self.lag_s,
+            self.t_ns[idx],
+            self.z_Sc[idx],
+            self.H[idx],
+            self.alpha_wrist[idx],
+            self.lag_s,
             dict(self.counts),
         )
 

@@ -117,9 +117,7 @@ def glove_data(
         if not sessions:
             raise typer.BadParameter("give sessions, or --reference-subjects N")
         if labels not in ("reference", "depth"):
-            raise typer.BadParameter(
-                "--labels must be reference (base-model data only) or depth"
-            )
+            raise typer.BadParameter("--labels must be reference (base-model data only) or depth")
         from handctl.glove_model.collect import sessions_data, subject_hand_shape
 
         shape, source = subject_hand_shape(subject) if labels == "depth" else (None, "")

@@ -47,7 +47,6 @@ DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "glove_base.pt"
 """The shipped base model (state dict; its sidecar is ``glove_base.json``)."""
 
 
-
 def sidecar_path(model_path: str | Path) -> Path:
     """The JSON sidecar beside a state dict (``x.pt`` -> ``x.json``)."""
     return Path(model_path).with_suffix(".json")

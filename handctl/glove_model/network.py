@@ -248,6 +248,4 @@ def build_side_tuned(config: GloveNetConfig, base: Any) -> Any:
 
 def count_parameters(model: Any, trainable_only: bool = False) -> int:
     """Number of (trainable) parameters of a module."""
-    return int(
-        sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only)
-    )
+    return int(sum(p.numel() for p in model.parameters() if p.requires_grad or not trainable_only))

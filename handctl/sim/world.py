@@ -442,8 +442,9 @@ class SimWorld:
             t_Sc_Sp = np.array([0.0, 0.0, -1.0])  # behind the camera: an empty view
         # One cluttered room per take: the background stays put from frame to frame.
         background = int(self.rng("camera/room").integers(2**31))
-        return render_board_view(self.board, R_Sc_Sp, t_Sc_Sp, self.intrinsics, rng,
-                                 background=background)
+        return render_board_view(
+            self.board, R_Sc_Sp, t_Sc_Sp, self.intrinsics, rng, background=background
+        )
 
     # -- truth without a sensor -----------------------------------------------------------------
     def truth_stream(self, rate_hz: float) -> SampleStream:

@@ -36,13 +36,24 @@ def tiny_base_cli(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("glove_cli")
     data = root / "ref.h5"
     rc = main(
-        ["train", "glove-data", "--reference-subjects", "3", "--seconds", "4", "--out", str(data),
-         "-q"]
+        [
+            "train",
+            "glove-data",
+            "--reference-subjects",
+            "3",
+            "--seconds",
+            "4",
+            "--out",
+            str(data),
+            "-q",
+        ]
     )
     assert rc == 0
     ref = read_glove_data(data)
     assert ref.label_source == "reference" and ref.subjects == [
-        "train-0000", "train-0001", "train-0002"
+        "train-0000",
+        "train-0001",
+        "train-0002",
     ]
     out = root / "base"
     rc = main(["train", "glove-base", str(data), "--preset", "tiny", "--out", str(out), "-q"])
@@ -54,8 +65,20 @@ def test_glove_base_cli_reports_bad_keys_and_missing_data(
     tiny_base_cli: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     data = tiny_base_cli.parent.parent / "ref.h5"
-    rc = main(["train", "glove-base", str(data), "--preset", "tiny", "--set", "network.bogus=1",
-               "--out", str(tmp_path / "x"), "-q"])
+    rc = main(
+        [
+            "train",
+            "glove-base",
+            str(data),
+            "--preset",
+            "tiny",
+            "--set",
+            "network.bogus=1",
+            "--out",
+            str(tmp_path / "x"),
+            "-q",
+        ]
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert rc != 0 and err[-1].startswith("error:") and "network.bogus" in err[-1]
     rc = main(["train", "glove-base", str(tmp_path / "none.h5"), "--out", str(tmp_path / "y")])
@@ -68,8 +91,10 @@ def test_reference_labels_of_a_session_and_their_absence_without_truth(
     take: Path, tmp_path: Path
 ) -> None:
     out = tmp_path / "ref.h5"
-    assert main(["train", "glove-data", str(take), "--labels", "reference", "--out", str(out),
-                 "-q"]) == 0
+    assert (
+        main(["train", "glove-data", str(take), "--labels", "reference", "--out", str(out), "-q"])
+        == 0
+    )
     data = read_glove_data(out)
     assert data.label_source == "reference" and data.subjects == [SUBJECT]
     assert len(data) == round(TAKE_S * 60)  # every 60 Hz glove reading
@@ -87,9 +112,27 @@ def test_personalisation_labels_come_from_the_depth_pipeline(
     and the truth record removed through the library, gives the same model bit for bit."""
     monkeypatch.chdir(tmp_path)  # no subject profile here: the default hand shape
     out_cli = tmp_path / "cli" / "side.pt"
-    rc = main(["train", "glove", str(take), "--subject", SUBJECT, "--method", "side",
-               "--preset", "tiny", *PERSONAL_SETS, "--base", str(tiny_base_cli),
-               "--out", str(out_cli), "--depth-every", "2", "-q"])
+    rc = main(
+        [
+            "train",
+            "glove",
+            str(take),
+            "--subject",
+            SUBJECT,
+            "--method",
+            "side",
+            "--preset",
+            "tiny",
+            *PERSONAL_SETS,
+            "--base",
+            str(tiny_base_cli),
+            "--out",
+            str(out_cli),
+            "--depth-every",
+            "2",
+            "-q",
+        ]
+    )
     assert rc == 0 and out_cli.is_file()
 
     stripped = strip_truth(take, tmp_path / "no_truth.mcap")

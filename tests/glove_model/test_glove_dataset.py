@@ -53,22 +53,40 @@ def test_bad_arrays_and_files_are_rejected(tmp_path: Path) -> None:
     data = small_reference(1, 1.0)
     with pytest.raises(ShapeError, match="readings"):
         GloveData(
-            data.readings[:, :40], data.angles, data.weights, data.log_time_ns,
-            data.session_index, data.layout, "reference", data.sessions,
+            data.readings[:, :40],
+            data.angles,
+            data.weights,
+            data.log_time_ns,
+            data.session_index,
+            data.layout,
+            "reference",
+            data.sessions,
         )
     bad = data.angles.copy()
     bad[0, 0] = np.nan
     with pytest.raises(ShapeError, match="finite"):
         GloveData(
-            data.readings, bad, data.weights, data.log_time_ns, data.session_index,
-            data.layout, "reference", data.sessions,
+            data.readings,
+            bad,
+            data.weights,
+            data.log_time_ns,
+            data.session_index,
+            data.layout,
+            "reference",
+            data.sessions,
         )
     # A NaN label with weight 0 is allowed (and stored as 0).
     w = data.weights.copy()
     w[0, 0] = 0.0
     ok = GloveData(
-        data.readings, bad, w, data.log_time_ns, data.session_index, data.layout,
-        "reference", data.sessions,
+        data.readings,
+        bad,
+        w,
+        data.log_time_ns,
+        data.session_index,
+        data.layout,
+        "reference",
+        data.sessions,
     )
     assert ok.angles[0, 0] == 0.0
     (tmp_path / "x.h5").write_bytes(b"not hdf5")
