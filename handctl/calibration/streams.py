@@ -103,35 +103,28 @@ def _sign_continuous(q: np.ndarray) -> np.ndarray:
     return out
 
 
-def _read_track(reader: SessionReader, location: str, topic: str) -> ImuTrack:
-    t, stamp, q, gyro, accel = [], [], [], [], []
-    for sample in reader.samples_of(topic):
-        value = sample.value
-        if not isinstance(value, ImuSample):
-            raise SessionFormatError(f"{reader.path.name}: {topic} does not hold IMU readings")
-        t.append(sample.log_time_ns)
-        stamp.append(value.stamp_ns)
-        q.append(value.q_G_S)
-        gyro.append(value.gyro_S)
-        accel.append(value.accel_S)
-    if len(t) < 2:
-        raise CalibrationError(f"{reader.path.name}: {topic} has {len(t)} readings, need >= 2")
-    t_ns = np.asarray(t, dtype=np.int64)
+def _make_track(
+    name: str, location: str, topic: str, rows: list[tuple[int, ImuSample]]
+) -> ImuTrack:
+    if len(rows) < 2:
+        raise CalibrationError(f"{name}: {topic} has {len(rows)} readings, need >= 2")
+    t_ns = np.asarray([t for t, _ in rows], dtype=np.int64)
     order = np.argsort(t_ns, kind="stable")
     t_ns = t_ns[order]
     keep = np.concatenate([[True], np.diff(t_ns) > 0])  # one reading per arrival time
     idx = order[keep]
-    quats = quaternion_normalize(np.asarray(q, dtype=np.float64)[idx])
+    samples = [rows[i][1] for i in idx]
+    quats = quaternion_normalize(np.asarray([v.q_G_S for v in samples], dtype=np.float64))
     if not np.all(np.isfinite(quats)):
-        raise SessionFormatError(f"{reader.path.name}: {topic} has non-finite orientations")
+        raise SessionFormatError(f"{name}: {topic} has non-finite orientations")
     return ImuTrack(
         location=location,
         topic=topic,
         t_ns=t_ns[keep],
-        stamp_ns=np.asarray(stamp, dtype=np.int64)[idx],
+        stamp_ns=np.asarray([v.stamp_ns for v in samples], dtype=np.int64),
         q_G_S=_sign_continuous(quats),
-        gyro_S=np.asarray(gyro, dtype=np.float64)[idx],
-        accel_S=np.asarray(accel, dtype=np.float64)[idx],
+        gyro_S=np.asarray([v.gyro_S for v in samples], dtype=np.float64),
+        accel_S=np.asarray([v.accel_S for v in samples], dtype=np.float64),
     )
 
 
@@ -171,7 +164,15 @@ def load_imu_tracks(
             topic = IMU_TOPICS[loc]
             if topic not in topics or topics[topic].count == 0:
                 raise CalibrationError(f"{path.name}: no IMU topic {topic} (needed for {purpose})")
-        return {loc: _read_track(reader, loc, IMU_TOPICS[loc]) for loc in wanted}
+        # One pass over the file for all the IMUs (each pass parses every chunk).
+        rows: dict[str, list[tuple[int, ImuSample]]] = {IMU_TOPICS[loc]: [] for loc in wanted}
+        for sample in reader.samples(list(rows)):
+            if not isinstance(sample.value, ImuSample):
+                raise SessionFormatError(f"{path.name}: {sample.topic} does not hold IMU readings")
+            rows[sample.topic].append((sample.log_time_ns, sample.value))
+    return {
+        loc: _make_track(path.name, loc, IMU_TOPICS[loc], rows[IMU_TOPICS[loc]]) for loc in wanted
+    }
 
 
 def trunk_rotation(session: str | Path) -> FloatArray:
