@@ -104,7 +104,6 @@ def test_reference_labels_of_a_session_and_their_absence_without_truth(
         reference_data(stripped)
 
 
-@pytest.mark.slow  # two passes of the depth network over a take: about 45 s on 2 busy cores
 def test_personalisation_labels_come_from_the_depth_pipeline(
     take: Path, tiny_base_cli: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
