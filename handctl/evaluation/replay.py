@@ -19,7 +19,12 @@ import numpy as np
 from handctl.errors import HandctlError, SessionFormatError
 from handctl.evaluation.perception import NO_TRUTH, PerceptionRecords
 from handctl.geometry.camera import CameraIntrinsics
-from handctl.perception.track import intrinsics_from_info, iter_depth_frames, select_frames
+from handctl.perception.track import (
+    depth_frame_count,
+    intrinsics_from_info,
+    iter_depth_frames,
+    select_frames,
+)
 from handctl.session.reader import SessionReader
 from handctl.session.samples import CameraInfoSample, DepthImage, HandJointsSample
 from handctl.session.topics import DEPTH_IMAGE, DEPTH_INFO, TRUTH_HAND_JOINTS
@@ -78,24 +83,6 @@ class ReplayResult:
     wall_s: float
 
 
-def _open_depth_session(path: Path) -> tuple[SessionReader, int, int, int, bool]:
-    reader = SessionReader(path).open()
-    try:
-        topics = reader.topics()
-        depth = topics.get(DEPTH_IMAGE)
-        if depth is None or depth.count == 0:
-            raise SessionFormatError(f"{path.name} has no depth frames (topic {DEPTH_IMAGE})")
-        if DEPTH_INFO not in topics:
-            raise SessionFormatError(f"{path.name} has no depth intrinsics (topic {DEPTH_INFO})")
-        truth = topics.get(TRUTH_HAND_JOINTS)
-        has_truth = truth is not None and truth.count > 0
-        assert depth.first_log_time_ns is not None and depth.last_log_time_ns is not None
-        return reader, depth.count, depth.first_log_time_ns, depth.last_log_time_ns, has_truth
-    except BaseException:
-        reader.close()
-        raise
-
-
 def check_depth_session(session: str | Path) -> None:
     """Check that ``session`` is a readable session with depth frames and their intrinsics.
 
@@ -104,8 +91,7 @@ def check_depth_session(session: str | Path) -> None:
     SessionFormatError
         Not a session file, or no depth frames / intrinsics.
     """
-    reader, *_ = _open_depth_session(Path(session))
-    reader.close()
+    depth_frame_count(session)
 
 
 def replay_perception(
@@ -137,8 +123,7 @@ def replay_perception(
     """
     path = Path(session)
     t_wall = time.perf_counter()
-    reader, total, t_first, t_last, has_truth = _open_depth_session(path)
-    reader.close()
+    total, t_first, t_last = depth_frame_count(path)
     chosen = select_frames(total, frames=frames, every=every)
     span_s = (t_last - t_first) / 1e9
     log_times: list[int] = []
@@ -168,13 +153,14 @@ def replay_perception(
     truth_t: list[int] = []
     truth_p: list[np.ndarray] = []
     truth_v: list[int] = []
-    if has_truth:
-        with SessionReader(path) as reader:
-            for sample in reader.samples_of(TRUTH_HAND_JOINTS):
-                if isinstance(sample.value, HandJointsSample):
-                    truth_t.append(sample.log_time_ns)
-                    truth_p.append(np.asarray(sample.value.positions, dtype=np.float64))
-                    truth_v.append(int(sample.value.view_state))
+    with SessionReader(path) as reader:
+        truth_info = reader.topics().get(TRUTH_HAND_JOINTS)
+        has_truth = truth_info is not None and truth_info.count > 0
+        for sample in reader.samples([TRUTH_HAND_JOINTS] if has_truth else []):
+            if isinstance(sample.value, HandJointsSample):
+                truth_t.append(sample.log_time_ns)
+                truth_p.append(np.asarray(sample.value.positions, dtype=np.float64))
+                truth_v.append(int(sample.value.view_state))
     if progress is not None:
         progress(span_s, span_s)
     assert intr is not None  # at least one frame ran: total > 0 and select_frames is non-empty
