@@ -81,6 +81,10 @@ class Recorder:
         Replace an existing output file instead of refusing to.
     progress, log
         Called with progress (seconds recorded, seconds planned) and with device messages.
+    on_batch
+        Called in the writer thread with every batch of readings after it is written, in
+        acquisition order per device (live tracking feeds its engine from here). It must return
+        quickly: a slow consumer holds up the writer.
     """
 
     def __init__(
@@ -93,6 +97,7 @@ class Recorder:
         overwrite: bool = False,
         progress: ProgressFn | None = None,
         log: LogFn | None = None,
+        on_batch: Callable[[Sequence[Reading]], None] | None = None,
     ) -> None:
         self.rig = rig
         self.out = Path(out)
@@ -101,6 +106,7 @@ class Recorder:
         self.overwrite = overwrite
         self._progress = progress
         self._log = log or (lambda msg: None)
+        self._on_batch = on_batch
         self._stop = threading.Event()
         self._interrupted = False
         self._crash: BaseException | None = None
@@ -159,6 +165,8 @@ class Recorder:
                 writer.write(reading.topic, reading.sample, reading.log_time_ns)
                 counts[reading.topic] = counts.get(reading.topic, 0) + 1
                 last_log_ns = max(last_log_ns, reading.log_time_ns)
+            if self._on_batch is not None:
+                self._on_batch(batch)
 
         restore = self._install_signal_handlers()
         try:
