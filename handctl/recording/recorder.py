@@ -38,7 +38,7 @@ LogFn = Callable[[str], None]
 class RecordingReport:
     """What a finished take holds."""
 
-    path: Path
+    path: Path | None
     duration_s: float
     wall_s: float
     messages: dict[str, int]
@@ -64,6 +64,22 @@ def check_topics(devices: dict[str, Device]) -> None:
             owner[topic] = name
 
 
+class _NullWriter:
+    """Stands in for the session writer when a take is not recorded (live tracking only)."""
+
+    def open(self) -> None:
+        return None
+
+    def write(self, topic: str, sample: object, log_time_ns: int) -> None:
+        return None
+
+    def add_json_metadata(self, name: str, record: dict[str, Any]) -> None:
+        return None
+
+    def close(self) -> None:
+        return None
+
+
 class Recorder:
     """Records one take from the devices of a rig into a session file.
 
@@ -72,7 +88,8 @@ class Recorder:
     rig
         The resolved rig configuration.
     out
-        Path of the MCAP file to write (parent folders are created).
+        Path of the MCAP file to write (parent folders are created); None writes no file (live
+        tracking without recording: readings only go to ``on_batch``).
     realtime
         Pace simulated devices as a live rig would; real devices are always real time.
     extra_metadata
@@ -85,12 +102,15 @@ class Recorder:
         Called in the writer thread with every batch of readings after it is written, in
         acquisition order per device (live tracking feeds its engine from here). It must return
         quickly: a slow consumer holds up the writer.
+    on_metadata
+        Called once, before the devices start, with the session's metadata records (name ->
+        JSON-able dict), e.g. the rig's trunk orientation that live fusion needs.
     """
 
     def __init__(
         self,
         rig: RigConfig,
-        out: str | Path,
+        out: str | Path | None,
         *,
         realtime: bool = False,
         extra_metadata: dict[str, dict[str, Any]] | None = None,
@@ -98,15 +118,17 @@ class Recorder:
         progress: ProgressFn | None = None,
         log: LogFn | None = None,
         on_batch: Callable[[Sequence[Reading]], None] | None = None,
+        on_metadata: Callable[[dict[str, dict[str, Any]]], None] | None = None,
     ) -> None:
         self.rig = rig
-        self.out = Path(out)
+        self.out = None if out is None else Path(out)
         self.realtime = realtime
         self.extra_metadata = extra_metadata or {}
         self.overwrite = overwrite
         self._progress = progress
         self._log = log or (lambda msg: None)
         self._on_batch = on_batch
+        self._on_metadata = on_metadata
         self._stop = threading.Event()
         self._interrupted = False
         self._crash: BaseException | None = None
@@ -137,11 +159,15 @@ class Recorder:
         health = {name: DeviceHealth(name, cfg.kind) for name, cfg in devices_cfg.items()}
         batches: queue.Queue[Sequence[Reading]] = queue.Queue(maxsize=self.rig.recorder.queue_size)
 
-        writer = SessionWriter(
-            self.out,
-            chunk_size=self.rig.recorder.chunk_size_kib * 1024,
-            flush_interval_s=self.rig.recorder.flush_interval_s,
-            overwrite=self.overwrite,
+        writer: SessionWriter | _NullWriter = (
+            _NullWriter()
+            if self.out is None
+            else SessionWriter(
+                self.out,
+                chunk_size=self.rig.recorder.chunk_size_kib * 1024,
+                flush_interval_s=self.rig.recorder.flush_interval_s,
+                overwrite=self.overwrite,
+            )
         )
         writer.open()  # an unwritable path fails here, before any device work
         try:
@@ -152,8 +178,11 @@ class Recorder:
                 records.update(device.session_metadata())
         except BaseException:
             writer.close()
-            self.out.unlink(missing_ok=True)
+            if self.out is not None:
+                self.out.unlink(missing_ok=True)
             raise
+        if self._on_metadata is not None:
+            self._on_metadata({**records, **self.extra_metadata})
         counts: dict[str, int] = {}
         threads: list[threading.Thread] = []
         t_wall0 = time.monotonic()
