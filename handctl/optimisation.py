@@ -29,16 +29,9 @@ def load_initial_weights(model: torch.nn.Module, path: str | Path, device: str) 
     ConfigError
         No file, not a state dict, or one that does not fit the model (first line of why).
     """
-    import torch
+    from handctl.checkpoint import load_state_dict_into
 
-    path = Path(path)
-    if not path.is_file():
-        raise ConfigError(f"init_weights: no state dict at {path}")
-    try:
-        model.load_state_dict(torch.load(path, map_location=device, weights_only=True))
-    except (OSError, RuntimeError, ValueError) as exc:
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ConfigError(f"init_weights {path}: {first}") from None
+    load_state_dict_into(model, path, device=device, what="init_weights state dict")
 
 
 @dataclass
@@ -93,10 +86,17 @@ def start_optimisation(
         total_steps = min(total_steps, max_steps)
     epoch, step = 0, 0
     if checkpoint is not None:
-        state = torch.load(checkpoint, map_location=device, weights_only=True)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        epoch, step = int(state["epoch"]), int(state["step"])
+        from handctl.checkpoint import load_torch_file
+
+        state = load_torch_file(checkpoint, device=device, what="training checkpoint")
+        try:
+            model.load_state_dict(state["model"])
+            opt.load_state_dict(state["optimizer"])
+            epoch, step = int(state["epoch"]), int(state["step"])
+        except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+            raise ConfigError(
+                f"cannot resume from {checkpoint}: not a handctl training checkpoint ({exc})"
+            ) from None
         if log is not None:
             log(f"resumed after epoch {epoch} (step {step})")
     sched = torch.optim.lr_scheduler.OneCycleLR(

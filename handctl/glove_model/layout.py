@@ -21,6 +21,10 @@ from handctl.errors import SessionFormatError, ShapeError
 __all__ = ["GloveLayout", "layout_of_session"]
 
 
+MAX_GRID_SIDE = 64
+"""Largest side of the sensor grid a layout may declare (a glove has a few dozen channels)."""
+
+
 @dataclass(frozen=True, eq=False)
 class GloveLayout:
     """Channel names and their cells on the glove's 2-D pattern.
@@ -44,8 +48,10 @@ class GloveLayout:
         if not names or len(set(names)) != len(names):
             raise ShapeError("glove layout: channel names must be unique and not empty")
         shape = tuple(int(v) for v in self.grid_shape)
-        if len(shape) != 2 or min(shape) <= 0:
-            raise ShapeError(f"glove layout: grid_shape must be two positive ints, got {shape}")
+        if len(shape) != 2 or min(shape) <= 0 or max(shape) > MAX_GRID_SIDE:
+            raise ShapeError(
+                f"glove layout: grid_shape must be two ints in [1, {MAX_GRID_SIDE}], got {shape}"
+            )
         idx = np.asarray(self.grid_index)
         if idx.shape != (len(names), 2) or not np.issubdtype(idx.dtype, np.integer):
             raise ShapeError(
@@ -97,7 +103,7 @@ class GloveLayout:
                 tuple(record["grid_shape"]),  # type: ignore[arg-type]
                 np.asarray(record["grid_index"], dtype=np.int64).reshape(-1, 2),
             )
-        except (ShapeError, TypeError, ValueError) as exc:
+        except (ShapeError, TypeError, ValueError, OverflowError) as exc:
             raise SessionFormatError(f"glove layout record is invalid: {exc}") from None
 
     def as_record(self) -> dict[str, Any]:

@@ -23,7 +23,8 @@ import numpy as np
 
 from handctl import __version__
 from handctl.body import ANGLE_NAMES, N_ANGLES
-from handctl.errors import ConfigError, ShapeError
+from handctl.checkpoint import load_state_dict_into
+from handctl.errors import ConfigError, HandctlError, ShapeError
 from handctl.glove_model.layout import GloveLayout
 from handctl.glove_model.network import GloveNetConfig, build_base, build_side_tuned
 from handctl.provenance import git_revision
@@ -279,12 +280,8 @@ def load_glove_model(path: str | Path | None = None, device: str = "cpu") -> Glo
     meta = read_sidecar(p)
     try:
         module = build_from_sidecar(meta)
-    except (KeyError, TypeError, ShapeError) as exc:
-        raise ConfigError(f"{sidecar_path(p)} describes no valid network: {exc}") from None
-    try:
-        state = torch.load(p, map_location=device, weights_only=True)
-        module.load_state_dict(state)
-    except (RuntimeError, OSError, ValueError) as exc:
-        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise ConfigError(f"cannot load glove model {p}: {first}") from None
+    except (KeyError, TypeError, ValueError, OverflowError, RuntimeError, HandctlError) as exc:
+        first = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+        raise ConfigError(f"{sidecar_path(p)} describes no valid network: {first}") from None
+    load_state_dict_into(module, p, device=device, what="glove model")
     return GloveModel(module.to(device), meta, p, device)

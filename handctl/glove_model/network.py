@@ -45,6 +45,10 @@ __all__ = [
 ]
 
 
+MAX_WIDTH = 4096
+"""Largest channel count or layer width a glove network config may ask for."""
+
+
 @dataclasses.dataclass
 class GloveNetConfig:
     """Sizes of the base, side and post-processing networks."""
@@ -62,8 +66,9 @@ class GloveNetConfig:
     def __post_init__(self) -> None:
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            if not isinstance(v, int) or isinstance(v, bool) or v <= 0:
-                raise ShapeError(f"network.{f.name} must be a positive int, got {v!r}")
+            # The upper bound keeps a damaged sidecar from asking for gigabytes of weights.
+            if not isinstance(v, int) or isinstance(v, bool) or not 0 < v <= MAX_WIDTH:
+                raise ShapeError(f"network.{f.name} must be an int in [1, {MAX_WIDTH}], got {v!r}")
         if self.post_kernel % 2 != 1:
             raise ShapeError(f"network.post_kernel must be odd, got {self.post_kernel}")
 
