@@ -94,7 +94,12 @@ class McapFileWriter:
         if compression == "zstd":
             import zstandard
 
-            self._compress = zstandard.ZstdCompressor(level=zstd_level).compress
+            # The frame checksum (xxh64, a few GB/s) makes the decompressor refuse a chunk with a
+            # flipped bit instead of handing back changed samples; a full CRC-32 check of every
+            # chunk on read would cost ~0.4 s per minute of depth stream.
+            self._compress = zstandard.ZstdCompressor(
+                level=zstd_level, write_checksum=True
+            ).compress
         elif compression == "lz4":
             import lz4.frame
 
