@@ -143,6 +143,11 @@ class McapFileWriter:
 
     # --- records ------------------------------------------------------------------------------
 
+    def replace_stream(self, stream: BinaryIO) -> None:
+        """Go on writing to ``stream``, which must already hold every byte written so far
+        (the session writer moves a take whose folder was removed back into place)."""
+        self._stream = stream
+
     def _write(self, data: bytes | bytearray | memoryview) -> None:
         self._stream.write(data)
         self._offset += len(data)

@@ -14,8 +14,10 @@ from __future__ import annotations
 import json
 import operator
 import os
+import shutil
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 from types import TracebackType
 from typing import Any, BinaryIO
@@ -56,6 +58,9 @@ class SessionWriter:
         killed process. Costs a disk sync per second.
     overwrite : bool
         Replace an existing file instead of refusing to.
+    warn : callable, optional
+        Called with a one-line message when the writer repairs something on its own (the
+        output folder was removed during the take and has been recreated).
 
     Examples
     --------
@@ -74,6 +79,7 @@ class SessionWriter:
         zstd_level: int = 1,
         fsync: bool = False,
         overwrite: bool = False,
+        warn: Callable[[str], None] | None = None,
     ) -> None:
         if compression not in COMPRESSIONS:
             raise ConfigError(f"compression must be one of {COMPRESSIONS}, got {compression!r}")
@@ -88,6 +94,9 @@ class SessionWriter:
         self._zstd_level = int(zstd_level)
         self._fsync = fsync
         self._overwrite = overwrite
+        self._warn = warn
+        #: How many times the file was put back after its folder was removed mid-take.
+        self.restored = 0
 
         self._file: BinaryIO | None = None
         self._mcap: McapFileWriter | None = None
@@ -311,8 +320,36 @@ class SessionWriter:
         since = mcap.pending_since
         if since is None or time.monotonic() - since < self._flush_interval_s:
             return False
+        self._restore_if_unlinked_locked(mcap)
         mcap.flush_chunk()
         return True
+
+    def _restore_if_unlinked_locked(self, mcap: McapFileWriter) -> None:
+        """Put the file back if someone removed it (or its folder) during the take.
+
+        Writing to an unlinked file succeeds silently and the take vanishes when it is closed;
+        instead the bytes written so far are copied to a new file at the same path (read back
+        through ``/proc/self/fd``, Linux) and writing goes on there.
+        """
+        file = self._file
+        if file is None or os.fstat(file.fileno()).st_nlink > 0:
+            return
+        file.flush()
+        proc_path = Path(f"/proc/self/fd/{file.fileno()}")
+        if not proc_path.exists():
+            raise SessionFormatError(
+                f"cannot write session {self._path}: the file was removed during the take"
+            )
+        self._path.parent.mkdir(parents=True, exist_ok=True)
+        with proc_path.open("rb") as old, self._path.open("xb") as new:
+            shutil.copyfileobj(old, new, 1 << 20)
+        replacement = self._path.open("ab")
+        mcap.replace_stream(replacement)
+        file.close()
+        self._file = replacement
+        self.restored += 1
+        if self._warn is not None:
+            self._warn(f"{self._path} was removed during the take; recreated it, nothing lost")
 
     def _flush_loop(self) -> None:
         # Sleeps until the oldest buffered message reaches the flush interval, then writes it.
@@ -324,6 +361,7 @@ class SessionWriter:
                     mcap = self._mcap
                     if mcap is None:
                         return
+                    self._restore_if_unlinked_locked(mcap)
                     if self._flush_if_due_locked(mcap) and self._fsync and self._file is not None:
                         os.fsync(self._file.fileno())
                     since = mcap.pending_since
@@ -365,6 +403,12 @@ class _IoErrors:
         tb: TracebackType | None,
     ) -> None:
         if isinstance(exc, OSError):
+            kept = ""
+            if self._path.is_file() and self._path.stat().st_size > 0:
+                kept = (
+                    f"; what was written so far is kept: `handctl recover {self._path}` "
+                    "rebuilds its index"
+                )
             raise SessionFormatError(
-                f"cannot write session {self._path}: {exc.strerror or exc}"
+                f"cannot write session {self._path}: {exc.strerror or exc}{kept}"
             ) from None
