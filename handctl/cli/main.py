@@ -12,7 +12,7 @@ import sys
 import typer
 
 from handctl import __version__
-from handctl.cli import calibrate, demo, inspect, record, recover, train
+from handctl.cli import calibrate, demo, devices, inspect, record, recover, track, train
 from handctl.cli import eval as eval_cmd
 
 app = typer.Typer(
@@ -41,7 +41,7 @@ def _root(
     """Multi-sensor hand tracking toolkit."""
 
 
-for module in (record, inspect, recover, calibrate, train, eval_cmd, demo):
+for module in (record, inspect, recover, calibrate, train, eval_cmd, demo, track, devices):
     module.register(app)
 
 

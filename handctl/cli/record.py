@@ -22,12 +22,16 @@ def record(
     ),
     subject: str | None = typer.Option(None, "--subject", help="Subject name."),
     seed: int | None = typer.Option(None, "--seed", help="Seed of the simulated take."),
-    duration: float | None = typer.Option(None, "--duration", help="Length of the take in s."),
+    duration: float | None = typer.Option(
+        None, "--duration", help="Length of the take in s; 0: until Ctrl-C (live rigs)."
+    ),
     out: Path | None = typer.Option(
         None, "--out", help="Output file; default sessions/<subject>/<timestamp>_<scenario>.mcap."
     ),
     realtime: bool = typer.Option(
-        False, "--realtime", help="Pace simulated devices as a live rig would."
+        False,
+        "--realtime",
+        help="Pace simulated devices as a live rig would (a rig with live devices always is).",
     ),
     overrides: list[str] = typer.Option(
         [], "--set", help="Override a rig setting, e.g. --set devices.glove.rate_hz=90."
@@ -66,6 +70,14 @@ def record(
             log=lambda msg: console.print(f"[yellow]{msg}[/]"),
         )
         report = recorder.run()
+    for name, dev in report.devices.items():
+        for fault in dev["faults"]:
+            gap = fault["gap_s"]
+            console.print(
+                f"[yellow]{name}: fault at {fault['at_s']:.1f} s: {fault['message']}; "
+                + ("never came back" if gap is None else f"gap {gap:.2f} s")
+                + "[/]"
+            )
     faults = sum(len(d["faults"]) for d in report.devices.values())
     dropped = sum(int(d["dropped"]) for d in report.devices.values())
     console.print(

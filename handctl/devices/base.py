@@ -132,3 +132,24 @@ class Device(abc.ABC):
     def session_metadata(self) -> dict[str, dict[str, Any]]:
         """Metadata records this device contributes to the session (name -> JSON-able dict)."""
         return {}
+
+    # -- optional, for the recorder's health report and clock estimate ------------------------
+    def stats(self) -> dict[str, int]:
+        """Counters of what the driver survived (e.g. ``crc_errors``, ``resyncs``, ``retries``).
+
+        Cumulative over reconnects; the recorder writes them into the session metadata.
+        """
+        return {}
+
+    def clock_topic(self) -> str | None:
+        """The topic whose header stamps carry this device's own clock (None: no clock).
+
+        The recorder pairs those stamps with the host log times to estimate the clock's offset
+        and drift. Default: the first topic outside ``/truth/`` (truth is stamped in take time).
+        """
+        return next((t for t in self.topics() if not t.startswith("/truth/")), None)
+
+    def clock_info(self) -> dict[str, Any]:
+        """Facts about the device clock for the metadata (e.g. ``{"source": "host"}`` for a
+        chip without a clock whose samples carry the host time of the request)."""
+        return {}

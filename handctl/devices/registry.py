@@ -14,7 +14,14 @@ from handctl.devices.base import Device, DeviceConfig, DeviceContext
 from handctl.errors import ConfigError
 
 _REGISTRY: dict[str, type[Device]] = {}
-_BUILTIN_MODULES = ("handctl.sim.devices",)
+#: Each imports without its optional dependency (pyserial, pyusb, pyrealsense2 are imported
+#: when a device connects), so every kind is listed whatever is installed.
+_BUILTIN_MODULES = (
+    "handctl.sim.devices",
+    "handctl.devices.bno055",
+    "handctl.devices.glove",
+    "handctl.devices.realsense",
+)
 _loaded = False
 
 D = TypeVar("D", bound=type[Device])

@@ -1,13 +1,21 @@
 """Build a :class:`~handctl.fusion.engine.FusionSetup` from a subject's profile, or the rig's
 defaults where the profile (or a step of it) is missing.
 
+Two entry points share one assembly: :func:`build_setup` for replaying a session file and
+:func:`build_live_setup` for live tracking, where there is no file yet, only the session's
+metadata records as the recorder hands them over before the devices start.
+
 What each part comes from, in order of preference (recorded in :attr:`SetupSources`):
 
-* segment lengths ``l1..l6``: the profile's ``segments`` step; else the population prior
-  scaled to the height in the session's ``subject`` record
-  (:func:`handctl.calibration.segments.prior_from_session`);
-* IMU mountings: the profile's ``npose`` step; else an N-pose calibration (Eq. 9) from the
-  session's own still hold, if it has one; else the rig's nominal strap-on mountings
+* trunk orientation ``R_G_Bt``: the session's ``trunk`` record (replay requires it); live
+  without one, the nominal upright trunk facing north (:data:`NOMINAL_R_G_BT`);
+* segment lengths ``l1..l6``: the profile's ``segments`` step (its jointly refined lengths when
+  it has them); else the population prior scaled to the height in the session's ``subject``
+  record (:func:`handctl.calibration.segments.prior_from_session`); live without a height, the
+  prior at :data:`DEFAULT_HEIGHT_M`;
+* IMU mountings: the profile's ``npose`` step (refined mountings when present); else an N-pose
+  calibration (Eq. 9) from the session's own still hold, if it has one (replay only: live, the
+  hold is still to come); else the rig's nominal strap-on mountings
   (:data:`NOMINAL_R_BU_SU`, :data:`NOMINAL_R_BF_SF`, head from :data:`NOMINAL_R_SH_SC` and a
   camera pitched :data:`NOMINAL_CAMERA_PITCH_DEG` down);
 * camera-to-head-IMU rotation: the profile's ``camera_imu`` step; else the rig's nominal
@@ -24,6 +32,7 @@ Only sensor topics and non-truth metadata records are read (the no-leak rule).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -38,11 +47,14 @@ if TYPE_CHECKING:
     from handctl.calibration.profile import CalibrationProfile
 
 __all__ = [
+    "DEFAULT_HEIGHT_M",
     "NOMINAL_CAMERA_PITCH_DEG",
     "NOMINAL_R_BF_SF",
     "NOMINAL_R_BU_SU",
+    "NOMINAL_R_G_BT",
     "NOMINAL_R_SH_SC",
     "SetupSources",
+    "build_live_setup",
     "build_setup",
 ]
 
@@ -55,7 +67,12 @@ NOMINAL_R_BF_SF = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 """Rig design: forearm IMU flat on the lateral side near the wrist, x towards the hand."""
 NOMINAL_CAMERA_PITCH_DEG = 37.5
 """Rig design: the head camera looks this far down from the head frame's forward axis."""
-for _R in (NOMINAL_R_SH_SC, NOMINAL_R_BU_SU, NOMINAL_R_BF_SF):
+NOMINAL_R_G_BT = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])
+"""Live default without a measured trunk: upright, facing north (x_Bt east, y_Bt down, z_Bt
+north)."""
+DEFAULT_HEIGHT_M = 1.75
+"""Live default subject height for the segment prior when the rig states none, m."""
+for _R in (NOMINAL_R_SH_SC, NOMINAL_R_BU_SU, NOMINAL_R_BF_SF, NOMINAL_R_G_BT):
     _R.setflags(write=False)
 
 
@@ -65,7 +82,7 @@ class SetupSources:
 
     Attributes
     ----------
-    segments, npose, camera_imu, lag, hand_shape, glove_model : str
+    segments, npose, camera_imu, lag, hand_shape, glove_model, trunk : str
         ``profile``, ``session N-pose hold``, ``population prior (height)``, ``nominal``,
         ``default``, a model path, ...
     subject : str or None
@@ -79,6 +96,17 @@ class SetupSources:
     lag: str
     hand_shape: str
     glove_model: str
+    trunk: str = "session record"
+
+    def defaults_used(self) -> list[str]:
+        """The parts that came from the rig's defaults rather than a calibration (to tell the
+        user), e.g. ``["segments: population prior (height)", "npose: nominal"]``."""
+        calibrated = ("profile", "session", "given", "personal")
+        return [
+            f"{name}: {value}"
+            for name, value in self.as_dict().items()
+            if name != "subject" and not str(value).startswith(calibrated)
+        ]
 
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
@@ -146,39 +174,162 @@ def build_setup(
     ConfigError
         No glove model could be loaded.
     """
-    from handctl.body.hand import default_hand_shape
     from handctl.calibration.segments import prior_from_session
     from handctl.calibration.streams import load_imu_tracks, trunk_rotation
 
     path = Path(session)
-    subject = None if profile is None else profile.subject
     R_G_Bt = trunk_rotation(path)
 
-    lag_s: float | None = None
-    if profile is not None and profile.has("segments"):
-        seg_cal = profile.segments()
-        segments = seg_cal.lengths
-        lag_s = float(seg_cal.lag_s)
-        seg_src = "profile"
-    else:
-        segments = prior_from_session(path).mean
-        seg_src = "population prior (height)"
+    def session_prior() -> tuple[Any, str]:
+        return prior_from_session(path).mean, "population prior (height)"
 
-    if profile is not None and profile.has("npose"):
-        npose = profile.npose()
-        mounts = (npose.R_Bh_Sh, npose.R_Bu_Su, npose.R_Bf_Sf)
-        npose_src = "profile"
-    else:
+    def session_npose() -> tuple[tuple[np.ndarray, ...], str]:
         from handctl.calibration.npose import calibrate_npose
 
         try:
             tracks = load_imu_tracks(path, purpose="fusion")
             cal = calibrate_npose(tracks, R_G_Bt)
-            mounts = (cal.R_Bh_Sh, cal.R_Bu_Su, cal.R_Bf_Sf)
-            npose_src = "session N-pose hold"
         except CalibrationError:
-            mounts = (_nominal_head_mount(), NOMINAL_R_BU_SU, NOMINAL_R_BF_SF)
-            npose_src = "nominal"
+            return _nominal_mounts(), "nominal"
+        return (cal.R_Bh_Sh, cal.R_Bu_Su, cal.R_Bf_Sf), "session N-pose hold"
+
+    return _assemble(
+        profile,
+        R_G_Bt=R_G_Bt,
+        trunk_src="session record",
+        prior=session_prior,
+        npose=session_npose,
+        depth_estimator=depth_estimator,
+        glove_model=glove_model,
+        glove_model_path=glove_model_path,
+        device=device,
+        noise=noise,
+        params=params,
+    )
+
+
+def build_live_setup(
+    records: Mapping[str, Mapping[str, Any]],
+    profile: CalibrationProfile | None,
+    *,
+    depth_estimator: Any,
+    glove_model: Any = None,
+    glove_model_path: str | None = None,
+    device: str = "cpu",
+    noise: EkfNoise | None = None,
+    params: FusionParams | None = None,
+) -> tuple[FusionSetup, SetupSources]:
+    """The engine's setup for live tracking, from the metadata records of the take to come.
+
+    Parameters
+    ----------
+    records : mapping of str to mapping
+        The session's metadata records (name -> JSON-decoded fields), as
+        :class:`~handctl.recording.recorder.Recorder` hands them to ``on_metadata``. Only
+        ``trunk`` (``q_G_Bt``, w x y z) and ``subject`` (``height_m``) are read; the ``truth``
+        record is never looked at (the no-leak rule).
+    profile, depth_estimator, glove_model, glove_model_path, device, noise, params
+        As in :func:`build_setup`.
+
+    Raises
+    ------
+    CalibrationError
+        A malformed ``trunk`` or ``subject`` record or profile step.
+    ConfigError
+        No glove model could be loaded.
+
+    Notes
+    -----
+    Unlike a replay there is no N-pose hold to calibrate from yet: without a profile the
+    mountings are the rig's nominal ones, and without records the trunk and height are the
+    live defaults (:data:`NOMINAL_R_G_BT`, :data:`DEFAULT_HEIGHT_M`); :class:`SetupSources`
+    says which.
+    """
+    from handctl.calibration.segments import population_prior
+
+    if "trunk" in records:
+        R_G_Bt = _trunk_from_record(records["trunk"])
+        trunk_src = "session record"
+    else:
+        R_G_Bt = NOMINAL_R_G_BT
+        trunk_src = "nominal (upright, facing north)"
+
+    def record_prior() -> tuple[Any, str]:
+        subject = records.get("subject")
+        if subject is None or "height_m" not in subject:
+            return (
+                population_prior(DEFAULT_HEIGHT_M).mean,
+                f"population prior (default height {DEFAULT_HEIGHT_M} m)",
+            )
+        try:
+            height = float(subject["height_m"])
+            return population_prior(height).mean, "population prior (height)"
+        except (TypeError, ValueError, HandctlError) as exc:
+            raise CalibrationError(f"bad subject height in the rig's metadata: {exc}") from None
+
+    return _assemble(
+        profile,
+        R_G_Bt=R_G_Bt,
+        trunk_src=trunk_src,
+        prior=record_prior,
+        npose=lambda: (_nominal_mounts(), "nominal"),
+        depth_estimator=depth_estimator,
+        glove_model=glove_model,
+        glove_model_path=glove_model_path,
+        device=device,
+        noise=noise,
+        params=params,
+    )
+
+
+def _trunk_from_record(record: Mapping[str, Any]) -> np.ndarray:
+    from handctl.geometry import matrix_from_quaternion
+    from handctl.geometry.quaternions import quaternion_normalize
+
+    try:
+        q = np.asarray(record["q_G_Bt"], dtype=np.float64)
+        return matrix_from_quaternion(quaternion_normalize(q))
+    except (KeyError, TypeError, ValueError, HandctlError) as exc:
+        raise CalibrationError(f"bad trunk orientation in the rig's metadata: {exc}") from None
+
+
+def _nominal_mounts() -> tuple[np.ndarray, ...]:
+    return (_nominal_head_mount(), NOMINAL_R_BU_SU, NOMINAL_R_BF_SF)
+
+
+def _assemble(
+    profile: CalibrationProfile | None,
+    *,
+    R_G_Bt: np.ndarray,
+    trunk_src: str,
+    prior: Callable[[], tuple[Any, str]],
+    npose: Callable[[], tuple[tuple[np.ndarray, ...], str]],
+    depth_estimator: Any,
+    glove_model: Any,
+    glove_model_path: str | None,
+    device: str,
+    noise: EkfNoise | None,
+    params: FusionParams | None,
+) -> tuple[FusionSetup, SetupSources]:
+    """One setup from a profile, with ``prior``/``npose`` giving the fallbacks (lazily: a
+    replay's N-pose reads the IMU streams, which a profile makes unnecessary)."""
+    from handctl.body.hand import default_hand_shape
+
+    subject = None if profile is None else profile.subject
+    lag_s: float | None = None
+    if profile is not None and profile.has("segments"):
+        lag_s = float(profile.segments().lag_s)
+        segments = profile.segment_lengths()
+        seg_src = "profile (refined)" if profile.refined() is not None else "profile"
+    else:
+        segments, seg_src = prior()
+
+    if profile is not None and profile.has("npose"):
+        by_loc = profile.mountings()
+        mounts: tuple[np.ndarray, ...] = (by_loc["head"], by_loc["upper_arm"], by_loc["forearm"])
+        npose_src = "profile (refined)" if profile.refined() is not None else "profile"
+    else:
+        mounts, npose_src = npose()
 
     if profile is not None and profile.has("camera_imu"):
         R_Sh_Sc = profile.camera_imu().R_Sh_Sc
@@ -228,5 +379,6 @@ def build_setup(
         lag=lag_src,
         hand_shape=shape_src,
         glove_model=glove_src,
+        trunk=trunk_src,
     )
     return setup, sources

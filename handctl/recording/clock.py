@@ -16,6 +16,15 @@ class RecordingClock:
         self._mono0 = time.monotonic_ns()
         self.start_ns = time.time_ns() if start_wall_ns is None else int(start_wall_ns)
 
+    def restart(self, start_wall_ns: int | None = None) -> None:
+        """Anchor the clock again at now: the take starts here (after the rig's set-up).
+
+        Call it before any device reads the clock; log times already handed out keep the old
+        origin.
+        """
+        self._mono0 = time.monotonic_ns()
+        self.start_ns = time.time_ns() if start_wall_ns is None else int(start_wall_ns)
+
     def now_ns(self) -> int:
         """Current log time in ns (monotonic, epoch-anchored)."""
         return self.start_ns + (time.monotonic_ns() - self._mono0)
