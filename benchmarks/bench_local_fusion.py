@@ -15,10 +15,30 @@ on every depth frame; ``variants`` repeats the merge with the other choices of
 :class:`~handctl.fusion.local.LocalFusionParams`. ``--plot`` draws the paper's Fig. 8 (mean
 joint angle over time for depth, glove, merged and truth, with the mean α).
 
+Held-out users (``--demo DIR...``): folders written by ``handctl demo --subject NAME --out DIR``
+(a new user taken through the whole pipeline: calibration take, glove side-tuned on its depth
+labels, separate test take). On each test take: the depth network, the user's side-tuned glove
+(interpolated at the camera frames' capture times, as the fusion engine does), the profile's
+hand shape, and the merge by the paper's α rule and by the per-angle error model
+(:mod:`handctl.fusion.error_model`; the shipped one, or ``--error-model PATH``), scored as
+``handctl eval`` scores ``local``. Merged and glove count on every camera frame, depth where it
+found a hand; ``merged_error_model_alpha_fingers`` is the error model with
+``ambiguous_finger="alpha"`` (ambiguous fingers merged by their low α, not replaced by the
+glove). ``oracle_pick_better`` picks per frame and angle whichever source is nearer the
+truth (uses truth: a bound, not a method).
+
+Fitting (``--fit DIR... --out PATH``): the error model from demo folders of *training* subjects
+(``train-NNNN``, the users the depth network and the base glove were trained on; other names
+are refused: the no-leak rule), written as JSON (the shipped table is
+``handctl/fusion/error_models/default.json``).
+
+Depth tracks are cached as ``DIR/test.track.npz`` (``--no-cache`` recomputes them).
+
 Prints one JSON object.
 
 Run: ``python benchmarks/bench_local_fusion.py [--frames N]
-[--session TAKE.mcap --subject NAME [--plot fig8.png] [--seed S]]``
+[--session TAKE.mcap --subject NAME [--plot fig8.png] [--seed S]]
+[--demo DIR... [--error-model PATH]] [--fit DIR... --out PATH]``
 """
 
 from __future__ import annotations
@@ -39,7 +59,14 @@ from handctl.body.hand import (
     inverse_kinematics,
     sample_angles,
 )
-from handctl.fusion.local import LocalFusionParams, angle_accuracy, fuse_local, fuse_local_batch
+from handctl.fusion.error_model import AngleErrorModel, fit_error_model, load_error_model
+from handctl.fusion.local import (
+    LocalFusionParams,
+    angle_accuracy,
+    angle_alpha,
+    fuse_local,
+    fuse_local_batch,
+)
 
 FRAME_BUDGET_MS = 1.0
 GLOVE_SHRINK = 0.35
@@ -47,6 +74,9 @@ GLOVE_BIAS_RAD = 0.18
 GLOVE_SLOW_RAD = 0.18
 GLOVE_WHITE_RAD = 0.05
 GLOVE_CORR_FRAMES = 30.0
+CAMERA_LATENCY_NS = 25_000_000
+GLOVE_LATENCY_NS = 4_000_000
+TRAINING_PREFIX = "train-"
 
 
 def _smooth_noise(rng: np.random.Generator, n: int, k: int, corr_frames: float) -> np.ndarray:
@@ -227,6 +257,24 @@ def _variants(glove: np.ndarray, shape: HandShape, track: Any, truth: np.ndarray
                 "joint_mae_rad": acc["joint_mae_rad"],
                 "mean_angle_dev_mean_rad": acc["mean_angle_dev_rad"]["mean"],  # type: ignore[index]
             }
+        # The shipped error model was fitted on side-tuned gloves, not on this stand-in's error
+        # structure: a check that it does no harm here, not a measure of its gain.
+        prm = LocalFusionParams(ambiguous_finger=finger, error_model=load_error_model())  # type: ignore[arg-type]
+        fused = fuse_local_batch(
+            glove,
+            shape,
+            joints_Sc=track.joints_Sc,
+            alpha=track.alpha,
+            finger_ambiguous=track.finger_ambiguous,
+            hand_ambiguous=track.hand_ambiguous,
+            found=track.found,
+            params=prm,
+        )
+        acc = angle_accuracy(fused.angles, truth)
+        out[f"ambiguous_finger={finger},error_model=shipped"] = {
+            "joint_mae_rad": acc["joint_mae_rad"],
+            "mean_angle_dev_mean_rad": acc["mean_angle_dev_rad"]["mean"],  # type: ignore[index]
+        }
     return out
 
 
@@ -269,6 +317,216 @@ def _plot_fig8(
     return path
 
 
+# -- held-out users and fitting from demo folders ----------------------------------------------
+
+
+def _demo_subject(folder: Path) -> str:
+    subjects = sorted(p.name for p in (folder / "subjects").iterdir() if p.is_dir())
+    if len(subjects) != 1:
+        raise SystemExit(f"{folder}: expected one subject under subjects/, found {subjects}")
+    return subjects[0]
+
+
+def _truth_capture(session: Path, t_ns: np.ndarray) -> np.ndarray:
+    """Truth angles (N, 21) on the capture clock at ``t_ns`` (as handctl eval puts them)."""
+    from handctl.session import topics
+    from handctl.session.reader import SessionReader
+
+    with SessionReader(session) as reader:
+        offset = None
+        for s in reader.samples_of(topics.TRUTH_HAND_POSITION):
+            offset = s.log_time_ns - s.value.stamp_ns
+            break
+        rows = [
+            (s.value.stamp_ns, s.value.angles) for s in reader.samples_of(topics.TRUTH_HAND_ANGLES)
+        ]
+    if offset is None or not rows:
+        raise SystemExit(f"{session}: no truth topics (a simulated take is needed)")
+    tt = np.array([r[0] for r in rows], dtype=np.int64) + offset
+    ang = np.array([r[1] for r in rows])
+    return _interp_rows(t_ns, tt, ang)
+
+
+def _interp_rows(t_query: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Linear interpolation of the columns of ``values`` (M, K) at ``t_query``, held at the ends."""
+    x, tt = t_query.astype(np.float64), t.astype(np.float64)
+    return np.stack([np.interp(x, tt, values[:, k]) for k in range(values.shape[1])], axis=-1)
+
+
+def demo_inputs(folder: Path, cache: bool = True) -> dict[str, Any]:
+    """The local fusion's inputs on a demo folder's test take, with truth (module docstring)."""
+    from handctl.calibration.profile import CalibrationProfile
+    from handctl.glove_model.labels import read_glove
+    from handctl.glove_model.model import load_glove_model
+    from handctl.perception.track import DepthTrack, estimate_depth_track
+
+    subject = _demo_subject(folder)
+    take = folder / "sessions" / "test.mcap"
+    cached = folder / "test.track.npz"
+    if cache and cached.is_file():
+        z = np.load(cached)
+        track = DepthTrack(*(z[k] for k in ("t", "found", "joints", "alpha", "amb", "fing")))
+    else:
+        track = estimate_depth_track(take)
+        if cache:
+            np.savez(
+                cached,
+                t=track.log_time_ns,
+                found=track.found,
+                joints=track.joints_Sc,
+                alpha=track.alpha,
+                amb=track.hand_ambiguous,
+                fing=track.finger_ambiguous,
+            )
+    profile = CalibrationProfile.load(folder / "subjects" / subject / "calibration.toml")
+    glove_model = load_glove_model(folder / "subjects" / subject / "glove" / "side.pt")
+    t_glove, readings, names = read_glove(take)
+    if tuple(names) != glove_model.layout.channel_names:
+        readings = readings[:, glove_model.layout.reorder_from(names)]
+    t_cap = track.log_time_ns - CAMERA_LATENCY_NS
+    glove = _interp_rows(t_cap, t_glove - GLOVE_LATENCY_NS, glove_model.predict(readings))
+    return {
+        "subject": subject,
+        "track": track,
+        "shape": profile.bones().shape,
+        "glove": glove,
+        "truth": _truth_capture(take, t_cap),
+    }
+
+
+def _fuse(inp: dict[str, Any], params: LocalFusionParams) -> Any:
+    track = inp["track"]
+    return fuse_local_batch(
+        inp["glove"],
+        inp["shape"],
+        joints_Sc=track.joints_Sc,
+        alpha=track.alpha,
+        finger_ambiguous=track.finger_ambiguous,
+        hand_ambiguous=track.hand_ambiguous,
+        found=track.found,
+        params=params,
+    )
+
+
+def _scores(inp: dict[str, Any], merged: dict[str, np.ndarray]) -> dict[str, Any]:
+    from handctl.body.hand import inverse_kinematics
+
+    track, truth = inp["track"], inp["truth"]
+    depth = np.full_like(truth, np.nan)
+    ok = track.found & np.isfinite(track.joints_Sc).all(axis=(1, 2))
+    depth[ok] = inverse_kinematics(track.joints_Sc[ok], inp["shape"])
+    out: dict[str, Any] = {}
+    single = {"depth": depth, "glove": inp["glove"]}
+    acc = {k: angle_accuracy(v, truth) for k, v in {**single, **merged}.items()}
+    best_mae = min(acc[k]["joint_mae_rad"] for k in single)
+    best_dev = min(acc[k]["mean_angle_dev_rad"]["mean"] for k in single)  # type: ignore[index]
+    for k, a in acc.items():
+        out[k] = {
+            "joint_mae_rad": a["joint_mae_rad"],
+            "mean_angle_dev_rad": a["mean_angle_dev_rad"]["mean"],  # type: ignore[index]
+        }
+        if k in merged:
+            out[k]["over_best_single"] = {
+                "joint_mae": a["joint_mae_rad"] / best_mae,  # type: ignore[operator]
+                "mean_angle_dev": a["mean_angle_dev_rad"]["mean"] / best_dev,  # type: ignore[index]
+            }
+    return out
+
+
+def demo_accuracy(folders: list[Path], model: AngleErrorModel, cache: bool) -> dict[str, Any]:
+    """Paper α rule against the error-model merge on held-out demo folders."""
+    rows = []
+    for folder in folders:
+        inp = demo_inputs(folder, cache)
+        alpha_rule = _fuse(inp, LocalFusionParams())
+        with_model = _fuse(inp, LocalFusionParams(error_model=model))
+        model_alpha_fingers = _fuse(
+            inp, LocalFusionParams(error_model=model, ambiguous_finger="alpha")
+        )
+        merged_mode = alpha_rule.hand_mode == "merged"
+        # A bound: per frame and angle whichever source is nearer the truth.
+        pick = alpha_rule.depth_angles.copy()
+        near = np.abs(pick - inp["truth"]) < np.abs(inp["glove"] - inp["truth"])
+        pick = np.where(merged_mode[:, None] & near, pick, inp["glove"])
+        rows.append(
+            {
+                "folder": str(folder),
+                "subject": inp["subject"],
+                "camera_frames": len(inp["track"]),
+                "merged_share": float(merged_mode.mean()),
+                "local": _scores(
+                    inp,
+                    {
+                        "merged_alpha": alpha_rule.angles,
+                        "merged_error_model": with_model.angles,
+                        "merged_error_model_alpha_fingers": model_alpha_fingers.angles,
+                        "oracle_pick_better": pick,
+                    },
+                ),
+            }
+        )
+    mean = {
+        k: {
+            m: float(np.mean([r["local"][k]["over_best_single"][m] for r in rows]))
+            for m in ("joint_mae", "mean_angle_dev")
+        }
+        for k in (
+            "merged_alpha",
+            "merged_error_model",
+            "merged_error_model_alpha_fingers",
+            "oracle_pick_better",
+        )
+    }
+    return {"error_model": dict(model.provenance), "users": rows, "mean_over_best_single": mean}
+
+
+def fit_from_demos(folders: list[Path], out: Path, cache: bool) -> dict[str, Any]:
+    """Fit the error model on training subjects' demo folders and write it (module docstring)."""
+    from handctl.provenance import git_revision
+
+    glove, depth, truth, alpha, subjects = [], [], [], [], []
+    reduction = "mean"
+    for folder in folders:
+        inp = demo_inputs(folder, cache)
+        if not inp["subject"].startswith(TRAINING_PREFIX):
+            raise SystemExit(
+                f"{folder}: subject {inp['subject']!r} is not a training subject "
+                f"({TRAINING_PREFIX}NNNN); its truth may not be used for the error model"
+            )
+        # Ambiguous fingers are fitted by their α too, so that every bin has frames.
+        fused = _fuse(inp, LocalFusionParams(ambiguous_finger="alpha"))
+        m = fused.hand_mode == "merged"
+        track = inp["track"]
+        a = np.where(np.isfinite(track.joints_Sc).all(axis=-1), track.alpha, 0.0)[m]
+        glove.append(inp["glove"][m])
+        depth.append(fused.depth_angles[m])
+        truth.append(inp["truth"][m])
+        alpha.append(angle_alpha(a, reduction))
+        subjects.append(inp["subject"])
+    model = fit_error_model(
+        np.concatenate(glove),
+        np.concatenate(depth),
+        np.concatenate(truth),
+        np.concatenate(alpha),
+        alpha_reduction=reduction,
+        objective="variance",
+        provenance={
+            "subjects": subjects,
+            "takes": "handctl demo per subject: calibration (protocol, seed 1), side-tuned "
+            "glove on its depth labels, test take (protocol, seed 3); merged frames only",
+            "fitted_by": "benchmarks/bench_local_fusion.py --fit",
+            "git_revision": git_revision(),
+        },
+    )
+    model.save(out)
+    return {
+        "written": str(out),
+        "subjects": subjects,
+        "frames": int(model.provenance["frames"]),
+        "mean_weight": float(model.weight.mean()),
+    }
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=2000, help="frames for the speed run")
@@ -276,7 +534,22 @@ def main() -> None:
     ap.add_argument("--subject", default="eval-0001", help="subject of --session")
     ap.add_argument("--seed", type=int, default=0, help="seed of the glove stand-in")
     ap.add_argument("--plot", type=Path, help="write the Fig. 8 plot here (with --session)")
+    ap.add_argument("--demo", type=Path, nargs="+", help="held-out users' handctl demo folders")
+    ap.add_argument("--error-model", type=Path, help="error model for --demo; default: shipped")
+    ap.add_argument("--fit", type=Path, nargs="+", help="training users' demo folders to fit on")
+    ap.add_argument("--out", type=Path, help="where --fit writes the error model (JSON)")
+    ap.add_argument("--no-cache", action="store_true", help="recompute the depth tracks")
     args = ap.parse_args()
+    if args.fit:
+        if args.out is None:
+            ap.error("--fit needs --out")
+        print(json.dumps(_round(fit_from_demos(args.fit, args.out, not args.no_cache)), indent=2))
+        return
+    if args.demo:
+        model = load_error_model(args.error_model)
+        report = demo_accuracy(args.demo, model, not args.no_cache)
+        print(json.dumps(_round(report), indent=2))
+        return
 
     from threadpoolctl import threadpool_limits
 

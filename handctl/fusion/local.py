@@ -31,6 +31,10 @@ finger and hand ambiguity of Sec. 4.1), the glove pose (21 angles) and the subje
    long finger's abduction and the thumb's axial rotation on the whole chain; ``w`` is the
    smallest of those α by default (``LocalFusionParams.angle_alpha``: ``"min"``, ``"mean"`` or
    ``"product"``), since one bad joint spoils the angle whatever the others are.
+   With ``LocalFusionParams(error_model=...)`` (:mod:`handctl.fusion.error_model`) ``w`` is
+   instead the minimum-variance weight of the two sources' per-angle error statistics at the
+   angle's α (fitted on training subjects), 0 at α = 0: the paper's α rule trusts a confident
+   depth angle fully even where it is worse than the glove's.
 5. **Ambiguity.** An ambiguous finger takes the glove angles and the aligned glove base (α = 0 on
    all its joints); an ambiguous hand, a frame without a depth pose, or one with fewer than three
    usable alignment nodes takes the glove pose whole, placed at the fallback pose if one is given
@@ -76,6 +80,7 @@ from handctl.body.hand import (
     inverse_kinematics,
 )
 from handctl.errors import ShapeError
+from handctl.fusion.error_model import AngleErrorModel
 from handctl.geometry.alignment import kabsch
 from handctl.geometry.checks import FloatArray, check_rotation_matrix, check_shape
 from handctl.perception.confidence import (
@@ -154,13 +159,23 @@ class LocalFusionParams:
         ``"alpha"``: the finger flags are ignored and the finger is merged by its α like any
         other (its α is low anyway); for depth networks whose low-α joints are still better
         than the glove (see the benchmark).
+    error_model : AngleErrorModel, optional
+        Merge the angles by this table's minimum-variance weights
+        (:meth:`~handctl.fusion.error_model.AngleErrorModel.merge`; ``angle_alpha`` is then
+        the table's own ``alpha_reduction``) instead of by α. None: the paper's α rule.
+        :func:`~handctl.fusion.error_model.load_error_model` gives the shipped table.
     """
 
     alignment_weight_floor: float = 0.05
     angle_alpha: Literal["min", "mean", "product"] = "min"
     ambiguous_finger: Literal["glove", "alpha"] = "glove"
+    error_model: AngleErrorModel | None = None
 
     def __post_init__(self) -> None:
+        if self.error_model is not None and not isinstance(self.error_model, AngleErrorModel):
+            raise ShapeError(
+                f"error_model must be an AngleErrorModel, got {type(self.error_model).__name__}"
+            )
         if not 0.0 < self.alignment_weight_floor <= 1.0:
             raise ShapeError(
                 f"alignment_weight_floor must lie in (0, 1], got {self.alignment_weight_floor}"
@@ -471,8 +486,12 @@ def fuse_local_batch(
         d_ik[:, ns, :] = nodes[:, ns, :]
         th_d = inverse_kinematics(d_ik, shape)
 
-        w_ang = angle_alpha(a_m, prm.angle_alpha)
-        th = g[idx] + w_ang * _wrap(th_d - g[idx])
+        em = prm.error_model
+        if em is None:
+            w_ang = angle_alpha(a_m, prm.angle_alpha)
+            th = g[idx] + w_ang * _wrap(th_d - g[idx])
+        else:
+            th, w_ang = em.merge(g[idx], th_d, angle_alpha(a_m, em.alpha_reduction))
         fk_merged = forward_kinematics(th, shape)
         angles[idx] = th
         alpha_used[idx] = w_ang
