@@ -2,7 +2,9 @@
 
 The whole replay of :func:`handctl.evaluation.fusion.replay_fusion` is timed: reading and
 decoding the session's sensor streams, the depth-to-pose network on every depth frame (batched,
-``--batch``), the glove model, local fusion at camera rate and the EKF at IMU rate. Writing
+``--batch``), the glove model, local fusion at camera rate and the EKF at IMU rate. With batches
+the engine runs both networks in a helper thread beside the filters, so ``depth_network_s``
+overlaps the rest (``other_s`` is what is left of the wall time, not the filters' own cost). Writing
 ``fused.mcap`` is not part of it (``handctl eval`` reports it separately). Without ``--session``
 a 60 s ``protocol`` take of the held-out subject ``eval-0001`` is recorded first (not timed).
 
@@ -28,7 +30,13 @@ def main() -> None:
     parser.add_argument("--subject", help="subject profile to use (default: the rig's defaults)")
     parser.add_argument("--device", default="cpu", help="torch device of both networks")
     parser.add_argument("--batch", type=int, default=16, help="depth frames per network call")
-    parser.add_argument("--threads", type=int, default=0, help="torch threads (0: torch's)")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=0,
+        help="torch threads (0: as `handctl eval` runs it, one fewer than torch's default "
+        "with batches: the engine's networks run in a helper thread beside the filters)",
+    )
     parser.add_argument("--duration", type=float, default=60.0, help="recorded take, s")
     parser.add_argument("--glove-model", help="glove model .pt (default: personal, else base)")
     args = parser.parse_args()
@@ -37,6 +45,8 @@ def main() -> None:
 
     if args.threads > 0:
         torch.set_num_threads(args.threads)
+    elif args.batch > 1 and not args.device.startswith("cuda"):
+        torch.set_num_threads(max(1, torch.get_num_threads() - 1))
     from handctl.calibration.profile import CalibrationProfile
     from handctl.evaluation.fusion import replay_fusion
     from handctl.fusion.engine import FusionParams

@@ -4,7 +4,9 @@ Renders frames of a simulated ``free`` take (subject ``eval-bench``, never used 
 then times, per frame and on one CPU thread (``torch.set_num_threads(1)``), the hand crop,
 the network with its joint aggregation, the heatmap confidence with the grid DBSCAN, and the
 whole :meth:`DepthPoseEstimator.estimate`; the confidence is also timed with scikit-learn's
-DBSCAN (``method="sklearn"``) in the same run and reported as a ratio. Prints one JSON object
+DBSCAN (``method="sklearn"``) in the same run and reported as a ratio, and the estimator's own
+path (α only, :func:`heatmap_alphas` over the maps of 16 frames; ``estimate_batch`` of 16
+frames) per frame. Prints one JSON object
 (median ms per frame; the target for network + confidence is 10 ms).
 
 Run: ``python benchmarks/bench_perception.py [--frames N] [--weights PATH]``
@@ -44,7 +46,7 @@ def main() -> None:
     import torch
 
     from handctl.config.rig import SimConfig
-    from handctl.perception.confidence import joint_confidences
+    from handctl.perception.confidence import heatmap_alphas, joint_confidences
     from handctl.perception.crop import crop_hand
     from handctl.perception.estimator import DepthPoseEstimator
     from handctl.perception.network import aggregate
@@ -77,7 +79,18 @@ def main() -> None:
     net_ms = _median_ms(network, args.frames)
     conf_ms = _median_ms(lambda i: joint_confidences(heat[i]), args.frames)
     conf_sk_ms = _median_ms(lambda i: joint_confidences(heat[i], method="sklearn"), args.frames)
+    # The estimator's path: α only, the maps of a batch of 16 frames in one call.
+    stack = np.stack(heat)
+    batch = 16
+    alpha_ms = _median_ms(
+        lambda i: heatmap_alphas(stack[(i * batch) % len(stack) :][:batch]),
+        max(1, args.frames // batch),
+    ) / min(batch, len(stack))
     total_ms = _median_ms(lambda i: est.estimate(frames[i], intr), args.frames)
+    batch_ms = _median_ms(
+        lambda i: est.estimate_batch(frames[(i * batch) % len(frames) :][:batch], intr),
+        max(1, args.frames // batch),
+    ) / min(batch, len(frames))
     print(
         json.dumps(
             {
@@ -91,8 +104,10 @@ def main() -> None:
                 "confidence_ms": round(conf_ms, 3),
                 "confidence_sklearn_ms": round(conf_sk_ms, 3),
                 "confidence_speedup_vs_sklearn": round(conf_sk_ms / conf_ms, 2),
+                "confidence_alpha_batched_ms": round(alpha_ms, 3),
                 "network_plus_confidence_ms": round(net_ms + conf_ms, 3),
                 "estimate_total_ms": round(total_ms, 3),
+                "estimate_batch16_ms_per_frame": round(batch_ms, 3),
                 "target_ms": TARGET_MS,
                 "meets_target": bool(net_ms + conf_ms <= TARGET_MS),
             }

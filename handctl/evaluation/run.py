@@ -22,7 +22,8 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -348,12 +349,32 @@ def _fusion(
         params=FusionParams(depth_batch=config.depth_batch),
     )
     fused = job.out / FUSED_FILE if config.write_fused else None
-    replay = replay_fusion(job.session, setup, fused_path=fused, progress=progress)
+    on_cpu = not config.device.startswith("cuda")
+    with _leave_a_core(on_cpu and config.depth_batch > 1):
+        replay = replay_fusion(job.session, setup, fused_path=fused, progress=progress)
     result = fusion_sections(
         job.session, replay, setup, sources.as_dict(), job.out / "plots", job.out
     )
     result["timing"]["device"] = config.device
     return result
+
+
+@contextmanager
+def _leave_a_core(active: bool) -> Iterator[None]:
+    """One torch thread fewer while it lasts: with batches, the engine runs the networks in a
+    helper thread and the filters in the caller's, and an intra-op thread of torch spinning on
+    the filters' core slows both down."""
+    if not active:
+        yield
+        return
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(max(1, threads - 1))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _perception(

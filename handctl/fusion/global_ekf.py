@@ -427,15 +427,18 @@ def chain_position_Sc(
 
 
 # -- small SO(3) helpers, unvalidated (the filter's inner loop) ----------------------------------
+# They take the elements out as Python floats (``tolist``): the same IEEE double arithmetic as on
+# numpy scalars, without numpy's per-element overhead.
 
 
 def _skew(v: FloatArray) -> FloatArray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+    x, y, z = v.tolist()
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
 
 
 def _qmul(a: FloatArray, b: FloatArray) -> FloatArray:
-    w1, x1, y1, z1 = a
-    w2, x2, y2, z2 = b
+    w1, x1, y1, z1 = a.tolist()
+    w2, x2, y2, z2 = b.tolist()
     return np.array(
         [
             w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
@@ -447,7 +450,7 @@ def _qmul(a: FloatArray, b: FloatArray) -> FloatArray:
 
 
 def _qmat(q: FloatArray) -> FloatArray:
-    w, x, y, z = q
+    w, x, y, z = q.tolist()
     return np.array(
         [
             [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
@@ -461,7 +464,8 @@ def _qexp(v: FloatArray) -> FloatArray:
     """Unit quaternion of the rotation vector ``v`` (rad)."""
     a = math.sqrt(float(v @ v))
     s = 0.5 if a < 1e-8 else math.sin(0.5 * a) / a
-    return np.array([math.cos(0.5 * a), s * v[0], s * v[1], s * v[2]])
+    x, y, z = v.tolist()
+    return np.array([math.cos(0.5 * a), s * x, s * y, s * z])
 
 
 def _qlog(q: FloatArray) -> FloatArray:

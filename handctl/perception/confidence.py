@@ -73,6 +73,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -95,6 +96,8 @@ HAND_MAX_AMBIGUOUS_FINGERS = 4
 HAND_MAX_LOW_JOINTS = 14
 #: Range of the rescaled raw heatmap in Eq. 1.
 _RESCALE_MAX = 65535.0
+#: Maps per vectorised pass of :func:`heatmap_alphas` (four frames of 23 joints).
+_ALPHA_BLOCK_MAPS = 92
 
 
 @dataclass(frozen=True)
@@ -303,20 +306,6 @@ def _filter_matrix(n_in: int, params: ConfidenceParams) -> NDArray[np.float32]:
     return out
 
 
-def _max_filter(x: NDArray[np.float32], r: int) -> NDArray[np.float32]:
-    """Maximum over the (2r+1)² square around each pixel of a (B, G, G) stack; -inf outside."""
-    B, H, W = x.shape
-    pad = np.full((B, H + 2 * r, W + 2 * r), -np.inf, dtype=x.dtype)
-    pad[:, r : r + H, r : r + W] = x
-    rows = pad[:, 0:H, :].copy()
-    for d in range(1, 2 * r + 1):
-        np.maximum(rows, pad[:, d : d + H, :], out=rows)
-    out = rows[:, :, 0:W].copy()
-    for d in range(1, 2 * r + 1):
-        np.maximum(out, rows[:, :, d : d + W], out=out)
-    return out
-
-
 # --------------------------------------------------------------------------- features
 
 
@@ -333,17 +322,36 @@ def _check_heatmaps(heatmaps: np.ndarray, ndim: int) -> NDArray[np.floating]:
     return h if h.dtype == np.float32 else h.astype(np.float64, copy=False)
 
 
-def _features_batch(
-    heatmaps: NDArray[np.floating], k: float, params: ConfidenceParams, method: Method
-) -> list[HeatmapFeatures]:
-    """Features of a (J, H, W) stack, vectorised over the stack."""
+class _Filtered(NamedTuple):
+    """The common first stage of a (N, H, W) stack: Eq. 1, the filtered maps, clusters, maxima."""
+
+    f_bbg: NDArray[np.float64]  # (N,)
+    filtered: NDArray[np.float32]  # (N, G, G), each rescaled to [0, 1]
+    valid: NDArray[np.bool_]  # (N,) not degenerate
+    labels: NDArray[np.int32] | None  # (N, G, G) cluster labels (when asked for)
+    n_c: NDArray[np.intp]  # (N,)
+    f_cov: NDArray[np.float64]  # (N,) reference px^2
+    max_rc: NDArray[np.intp]  # (M, 2) local maxima, grid px
+    max_img: NDArray[np.intp]  # (M,) their map, ascending
+    max_val: NDArray[np.float64]  # (M,) their filtered intensity
+
+
+def _filter_stack(
+    heatmaps: NDArray[np.floating],
+    k: float,
+    params: ConfidenceParams,
+    method: Method,
+    *,
+    with_labels: bool,
+) -> _Filtered:
+    """Everything but Eq. 3-7 for a (N, H, W) stack, vectorised over the stack."""
     if not k > 0:
         raise ShapeError(f"k must be positive, got {k!r}")
-    J, H, W = heatmaps.shape
+    N, H, W = heatmaps.shape
     G = params.grid_px
     s = params.reference_px / G  # reference px per grid px
 
-    flat = heatmaps.reshape(J, H * W)
+    flat = heatmaps.reshape(N, H * W)
     finite = np.isfinite(flat).all(axis=1)
     if not finite.all():
         flat = np.where(finite[:, None], flat, 0).astype(flat.dtype)
@@ -361,12 +369,15 @@ def _features_batch(
     mean = xn.mean(axis=1, dtype=np.float64) * _RESCALE_MAX
     f_bbg = np.log(np.maximum(mean, 1.0))
 
-    # Filtered map on the grid: resampling and all blur rounds as one matrix per axis.
+    # Filtered map on the grid: resampling and all blur rounds as one matrix per axis. Both
+    # products are stacked (one small GEMM per map) rather than one tall GEMM: OpenBLAS would
+    # spread a tall one over threads, which costs far more than it gains on maps this small
+    # (and much more still when the other cores are busy).
     mr = _filter_matrix(H, params)
     mc = _filter_matrix(W, params)
-    f = np.matmul(mr, np.matmul(xn.reshape(J * H, W), mc.T).reshape(J, H, G))
-    flo = f.reshape(J, -1).min(axis=1)
-    fspan = f.reshape(J, -1).max(axis=1) - flo
+    f = np.matmul(mr, np.matmul(xn.reshape(N, H, W), mc.T))
+    flo = f.reshape(N, -1).min(axis=1)
+    fspan = f.reshape(N, -1).max(axis=1) - flo
     # A blur that flattens the map (e.g. a one-pixel checkerboard) leaves only rounding noise.
     valid &= fspan > 1e-5
     f -= flo[:, None, None]
@@ -376,36 +387,72 @@ def _features_batch(
 
     # DBSCAN clusters of the thresholded filtered map (degenerate maps are all zero: no points).
     points = f >= params.point_threshold
-    labels, n_c, f_cov = _clusters(points, params, method, s)
+    labels, n_c, f_cov = _clusters(points, params, method, s, with_labels=with_labels)
 
     # Local maxima of the filtered map.
     max_rc, max_img, max_val = _local_maxima(f, params)
-    bounds = np.searchsorted(max_img, np.arange(J + 1))
-
     valid &= n_c > 0
+    return _Filtered(f_bbg, f, valid, labels, n_c, f_cov, max_rc, max_img, max_val)
+
+
+def _features_batch(
+    heatmaps: NDArray[np.floating], k: float, params: ConfidenceParams, method: Method
+) -> list[HeatmapFeatures]:
+    """Features of a (J, H, W) stack, vectorised over the stack."""
+    J = heatmaps.shape[0]
+    G = params.grid_px
+    s = params.reference_px / G  # reference px per grid px
+    st = _filter_stack(heatmaps, k, params, method, with_labels=True)
+    assert st.labels is not None
+    bounds = np.searchsorted(st.max_img, np.arange(J + 1))
     out: list[HeatmapFeatures] = []
     for j in range(J):
-        if not valid[j]:
+        if not st.valid[j]:
             out.append(_degenerate(G))
             continue
-        rc = max_rc[bounds[j] : bounds[j + 1]]
-        f_lm, f_d = _maxima_features(rc * s, max_val[bounds[j] : bounds[j + 1]])
-        kappa, alpha = kappa_alpha(f_bbg[j], n_c[j], f_cov[j], f_lm, f_d, k)
+        rc = st.max_rc[bounds[j] : bounds[j + 1]]
+        f_lm, f_d = _maxima_features(rc * s, st.max_val[bounds[j] : bounds[j + 1]])
+        kappa, alpha = kappa_alpha(st.f_bbg[j], st.n_c[j], st.f_cov[j], f_lm, f_d, k)
         out.append(
             HeatmapFeatures(
-                f_bbg=float(f_bbg[j]),
-                n_c=int(n_c[j]),
-                f_cov=float(f_cov[j]),
+                f_bbg=float(st.f_bbg[j]),
+                n_c=int(st.n_c[j]),
+                f_cov=float(st.f_cov[j]),
                 f_lm=f_lm,
                 f_d=f_d,
                 kappa=kappa,
                 alpha=alpha,
-                filtered=f[j],
-                cluster_labels=labels[j],
+                filtered=st.filtered[j],
+                cluster_labels=st.labels[j],
                 maxima=rc,
             )
         )
     return out
+
+
+def _alphas_batch(
+    heatmaps: NDArray[np.floating], k: float, params: ConfidenceParams, method: Method
+) -> NDArray[np.float64]:
+    """α of each map of a (N, H, W) stack: :func:`_features_batch` without the per-map objects
+    (the same values: Eq. 3-5 run per map only where there are several maxima)."""
+    N = heatmaps.shape[0]
+    s = params.reference_px / params.grid_px
+    st = _filter_stack(heatmaps, k, params, method, with_labels=False)
+    m = np.bincount(st.max_img, minlength=N)
+    f_lm = np.minimum(m, 1).astype(np.float64)  # 0 maxima: 0, one maximum: 1 (Eq. 4, 5)
+    f_d = f_lm.copy()
+    multi = np.flatnonzero((m > 1) & st.valid)
+    if multi.size:
+        bounds = np.searchsorted(st.max_img, np.arange(N + 1))
+        for j in multi.tolist():
+            lo, hi = bounds[j], bounds[j + 1]
+            f_lm[j], f_d[j] = _maxima_features(st.max_rc[lo:hi] * s, st.max_val[lo:hi])
+    # Eq. 6 in the order of kappa_alpha, Eq. 7 as alpha_from_kappa (both exactly rounded).
+    kappa = st.f_bbg * st.n_c * st.f_cov * f_lm * f_d
+    ok = st.valid & np.isfinite(kappa)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        alpha = np.where(kappa > k, 1.0 / np.sqrt(kappa / k), 1.0)
+    return np.where(ok, alpha, 0.0)
 
 
 def _local_maxima(
@@ -414,50 +461,76 @@ def _local_maxima(
     """Local maxima of a (J, G, G) stack: (row, col) (M, 2), map index (M,), value (M,).
 
     Sorted by map, then raster order. Of maxima within each other's window (necessarily equal:
-    a plateau) only the first in raster order is kept.
+    a plateau) only the first in raster order is kept. Only the pixels at or above the
+    threshold are examined (a few per cent of a heatmap), each against its neighbours (-inf
+    outside the map), dropping a pixel at its first larger neighbour: the same pixels as
+    comparing the map with its maximum filter.
     """
     J, G, _ = f.shape
     r = params.maxima_radius_px
-    mask = (f == _max_filter(f, r)) & (f >= params.maxima_threshold)
-    pad = np.zeros((J, G + 2 * r, G + 2 * r), dtype=bool)
-    pad[:, r : r + G, r : r + G] = mask
-    earlier = np.zeros_like(mask)
-    for dr in range(-r, 1):
-        for dc in range(-r, r + 1):
-            if dr == 0 and dc >= 0:
-                break
-            earlier |= pad[:, r + dr : r + dr + G, r + dc : r + dc + G]
-    mask &= ~earlier
-    idx = np.flatnonzero(mask)
-    img, rem = np.divmod(idx, G * G)
-    rc = np.stack(np.divmod(rem, G), axis=1)
-    return rc, img, f.ravel()[idx].astype(np.float64)
+    Gp = G + 2 * r
+    pad = np.full((J, Gp, Gp), -np.inf, dtype=f.dtype)
+    pad[:, r : r + G, r : r + G] = f
+    flat = pad.reshape(-1)
+    cand = np.flatnonzero(f.reshape(-1) >= params.maxima_threshold)
+    b, rem = np.divmod(cand, G * G)
+    rr, cc = np.divmod(rem, G)
+    base = (b * Gp + rr + r) * Gp + (cc + r)
+    value = flat[base]
+    # Nearest neighbours first: they reject most pixels, so later checks see few.
+    window = [(dr, dc) for dr in range(-r, r + 1) for dc in range(-r, r + 1) if (dr, dc) != (0, 0)]
+    window.sort(key=lambda o: o[0] ** 2 + o[1] ** 2)
+    for dr, dc in window:
+        ok = value >= flat[base + (dr * Gp + dc)]
+        base, value = base[ok], value[ok]
+    if base.size > 1:
+        # Plateaus: drop a maximum when another one lies in its window earlier in raster order
+        # (the padding keeps the lookups of maxima at a map's edge inside that map's frame).
+        earlier = np.zeros(base.size, dtype=bool)
+        for dr in range(-r, 1):
+            for dc in range(-r, r + 1):
+                if dr == 0 and dc >= 0:
+                    break
+                target = base + (dr * Gp + dc)
+                pos = np.minimum(np.searchsorted(base, target), base.size - 1)
+                earlier |= base[pos] == target
+        base, value = base[~earlier], value[~earlier]
+    b, rem = np.divmod(base, Gp * Gp)
+    rr, cc = np.divmod(rem, Gp)
+    rc = np.stack([rr - r, cc - r], axis=1)
+    return rc, b, value.astype(np.float64)
 
 
 def _clusters(
-    points: NDArray[np.bool_], params: ConfidenceParams, method: Method, s: float
-) -> tuple[NDArray[np.int32], NDArray[np.intp], NDArray[np.float64]]:
-    """Label images, cluster counts and Eq. 2 (reference px²) of a (J, G, G) point stack."""
+    points: NDArray[np.bool_],
+    params: ConfidenceParams,
+    method: Method,
+    s: float,
+    *,
+    with_labels: bool = True,
+) -> tuple[NDArray[np.int32] | None, NDArray[np.intp], NDArray[np.float64]]:
+    """Label images (None unless ``with_labels``), cluster counts and Eq. 2 (reference px²) of
+    a (J, G, G) point stack."""
     J, G, _ = points.shape
+    labels: NDArray[np.int32] | None = None
     if method == "grid":
         idx, cluster, n_c = dbscan_grid_points(
             points, eps=params.eps_px, min_samples=params.min_samples
         )
-        start = np.concatenate([[0], np.cumsum(n_c)[:-1]]).astype(np.intp)
-        img = idx // (G * G)
-        labels = np.full(points.shape, -1, dtype=np.int32)
-        labels.ravel()[idx] = cluster - start[img]
+        if with_labels:
+            start = np.concatenate([[0], np.cumsum(n_c)[:-1]]).astype(np.intp)
+            labels = np.full(points.shape, -1, dtype=np.int32)
+            labels.ravel()[idx] = cluster - start[idx // (G * G)]
     elif method == "sklearn":
         from handctl.perception.dbscan import dbscan_mask
 
-        labels, n_c = dbscan_mask(
+        sk_labels, n_c = dbscan_mask(
             points, eps=params.eps_px, min_samples=params.min_samples, method="sklearn"
         )
-        labels = labels.astype(np.int32)
+        labels = sk_labels.astype(np.int32)
         idx = np.flatnonzero(labels >= 0)
-        img = idx // (G * G)
         start = np.concatenate([[0], np.cumsum(n_c)[:-1]]).astype(np.intp)
-        cluster = labels.ravel()[idx] + start[img]
+        cluster = labels.ravel()[idx] + start[idx // (G * G)]
     else:
         raise ShapeError(f"unknown DBSCAN method {method!r} (use 'grid' or 'sklearn')")
 
@@ -578,6 +651,52 @@ def joint_confidences(
         raise ShapeError("heatmaps must hold at least one joint")
     feats = _features_batch(h, k, params or ConfidenceParams(), method)
     return np.array([f.alpha for f in feats], dtype=np.float64), feats
+
+
+def heatmap_alphas(
+    heatmaps: np.ndarray,
+    *,
+    k: float = DEFAULT_K,
+    params: ConfidenceParams | None = None,
+    method: Method = "grid",
+) -> NDArray[np.float64]:
+    """α of many heatmaps at once, without the per-map features (the inference path).
+
+    The same confidences as :func:`joint_confidences`, for any number of maps in one vectorised
+    pass: batch the 23 maps of several frames together.
+
+    Parameters
+    ----------
+    heatmaps : ndarray, shape (..., H, W), float
+        2-D heatmaps, any leading shape (e.g. (B, 23, H, W)), each ≥ 2×2.
+    k : float
+        Normalisation threshold of Eq. 7.
+    params : ConfidenceParams, optional
+        Image-processing settings; the defaults when None.
+    method : {"grid", "sklearn"}
+        DBSCAN implementation.
+
+    Returns
+    -------
+    ndarray, shape (...), float
+        Confidence of each map in [0, 1] (0 for a degenerate map).
+    """
+    h = np.asarray(heatmaps)
+    if h.ndim < 2:
+        raise ShapeError(f"heatmaps must have shape (..., H, W), got {h.shape}")
+    lead = h.shape[:-2]
+    stack = _check_heatmaps(h.reshape(-1, *h.shape[-2:]), 3)
+    if stack.shape[0] == 0:
+        return np.zeros(lead)
+    params = params or ConfidenceParams()
+    # A few frames' maps at a time: the intermediates of a larger stack fall out of the cache
+    # and each pass over them gets slower than the Python overhead that batching saves.
+    step = _ALPHA_BLOCK_MAPS
+    parts = [
+        _alphas_batch(stack[i : i + step], k, params, method)
+        for i in range(0, stack.shape[0], step)
+    ]
+    return np.concatenate(parts).reshape(lead)
 
 
 # --------------------------------------------------------------------------- ambiguity

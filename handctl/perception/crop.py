@@ -18,6 +18,7 @@ Crop-normalised coordinates ``(U, V, Z)`` (used by the network's targets and out
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -140,6 +141,19 @@ def check_frame(depth_mm: np.ndarray, intrinsics: CameraIntrinsics) -> None:
         )
 
 
+@lru_cache(maxsize=8)
+def _search_grid(h: int, w: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel coordinates (u, v) of the (h, w) search samples and its border band (read-only)."""
+    off = _STEP // 2
+    vs, us = np.mgrid[0:h, 0:w].astype(np.float32) * _STEP + off
+    m = _BORDER_SAMPLES
+    border = np.zeros((h, w), dtype=bool)
+    border[:m, :] = border[-m:, :] = border[:, :m] = border[:, -m:] = True
+    for a in (us, vs, border):
+        a.flags.writeable = False
+    return us, vs, border
+
+
 def _points(z: np.ndarray, us: np.ndarray, vs: np.ndarray, intr: CameraIntrinsics) -> np.ndarray:
     return np.stack([(us - intr.cx) * z / intr.fx, (vs - intr.cy) * z / intr.fy, z], axis=-1)
 
@@ -177,7 +191,7 @@ def locate_hand(
     off = _STEP // 2
     z = depth_mm[off::_STEP, off::_STEP].astype(np.float32) * 1e-3
     h, w = z.shape
-    vs, us = np.mgrid[0:h, 0:w].astype(np.float32) * _STEP + off
+    us, vs, border = _search_grid(h, w)
     fg = (z > _NEAR_M) & (z < _FAR_M)
     pixel_area = (_STEP / intrinsics.fx) ** 2  # m^2 per sample at 1 m depth
 
@@ -200,14 +214,16 @@ def locate_hand(
     jump[:, :-1] |= dzx
     jump[1:, :] |= dzy
     jump[:-1, :] |= dzy
-    n, labels = cv2.connectedComponents((fg & ~jump).astype(np.uint8), connectivity=4)
-    m = _BORDER_SAMPLES
-    border = np.zeros_like(fg)
-    border[:m, :] = border[-m:, :] = border[:, :m] = border[:, -m:] = True
+    _, labels = cv2.connectedComponents((fg & ~jump).astype(np.uint8), connectivity=4)
+    # A cheap bound on every blob's area in one pass: blobs far too small for a hand are not
+    # looked at one by one (the exact area below decides for the others).
+    rough_area = np.bincount(labels.ravel(), weights=np.square(z, dtype=np.float64).ravel())
+    rough_area *= pixel_area
     # (demoted, nearness, points, seed): the nearest hand-like blob wins, but a forearm stub
     # or a strip of an occluder's edge only when no other blob is hand-like.
     best: tuple[bool, float, np.ndarray, np.ndarray] | None = None
-    for k in range(1, n):
+    for k in np.flatnonzero(rough_area[1:] >= 0.5 * _MIN_AREA_M2).tolist():
+        k += 1
         mask = labels == k
         zk = z[mask]
         area = float(np.sum(zk**2)) * pixel_area

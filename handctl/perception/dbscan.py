@@ -7,10 +7,13 @@ the same label numbers too. On a grid the neighbourhood of every point is the sa
 (the integer offsets with ``hypot(dr, dc) <= eps``), so:
 
 1. **Core points** are the mask pixels whose footprint holds at least ``min_samples`` mask pixels
-   (the point itself included, as in scikit-learn): a sum of shifted copies of the mask.
+   (the point itself included, as in scikit-learn): counted at the points only, by looking up
+   each footprint offset in a padded copy of the mask.
 2. **Clusters** are the connected components of the core points, two core points being connected
-   when they lie within ``eps`` of each other. For ``eps < 2`` the footprint fits in 3×3 and
-   :func:`scipy.ndimage.label` with the footprint as structure does it; larger ``eps`` builds
+   when they lie within ``eps`` of each other. When the footprint is the 3×3 square (``sqrt(2) <=
+   eps < 2``) or the plus (``1 <= eps < sqrt(2)``), it is 8- or 4-connectivity and OpenCV's
+   ``connectedComponents`` labels the padded images stacked into one; other footprints that fit
+   in 3×3 use :func:`scipy.ndimage.label` with the footprint as structure, larger ``eps`` builds
    the edge list over the footprint's offsets and uses
    :func:`scipy.sparse.csgraph.connected_components`.
 3. **Cluster numbers** follow the raster order of each cluster's first core point. scikit-learn's
@@ -24,8 +27,8 @@ the same label numbers too. On a grid the neighbourhood of every point is the sa
    among the core points in its footprint. That is what we assign.
 5. Everything else is noise (label -1).
 
-The only work per pixel is a few shifted sums over the mask; the rest runs on the (few) mask
-points. ``method="sklearn"`` runs scikit-learn per image instead, as the reference.
+The only work per pixel is the labelling; the rest runs on the (few) mask points.
+``method="sklearn"`` runs scikit-learn per image instead, as the reference.
 """
 
 from __future__ import annotations
@@ -112,73 +115,107 @@ def dbscan_grid_points(
     offsets = footprint_offsets(eps)
     r = int(np.abs(offsets).max()) if len(offsets) else 0
     empty = np.zeros(0, dtype=np.intp)
-    if B * H * W == 0 or not m.any():
+    if B * H * W == 0:
         return empty, empty, np.zeros(B, dtype=np.intp)
-
-    # Pad by the footprint radius so that every shifted view stays inside the array.
+    # Everything below runs on the points (a few per cent of the pixels of a heatmap), in a
+    # frame padded by the footprint radius so that every neighbour lookup stays inside it.
+    idx = np.flatnonzero(m)
+    if idx.size == 0:
+        return empty, empty, np.zeros(B, dtype=np.intp)
     Hp, Wp = H + 2 * r, W + 2 * r
-    padded = np.zeros((B, Hp, Wp), dtype=np.uint8)
-    padded[:, r : r + H, r : r + W] = m
-    counts = _footprint_sum(padded, offsets, r, H, W)
-    core = m & (counts >= min_samples)
-
-    core_idx = np.flatnonzero(core)
-    if core_idx.size == 0:
+    b, rem = np.divmod(idx, H * W)
+    rr, cc = np.divmod(rem, W)
+    base = (b * Hp + rr + r) * Wp + (cc + r)
+    flat_off = (offsets[:, 0] * Wp + offsets[:, 1]).tolist()
+    padded = np.zeros(B * Hp * Wp, dtype=np.uint8)
+    padded[base] = 1
+    counts = np.zeros(idx.size, dtype=np.int32)
+    for off in flat_off:
+        counts += padded[base + off]
+    core = counts >= min_samples
+    if not core.any():
         return empty, empty, np.zeros(B, dtype=np.intp)
-    comp = _components(core, core_idx, offsets, r)
+    core_base = base[core]
+    labels, n_labels = _component_image(padded, core_base, offsets, r, (B, Hp, Wp))
+    comp = labels[core_base]
 
     # Number clusters by their first core point in raster order (scikit-learn's creation order).
-    # core_idx is ascending, so a component's first occurrence in comp is its first point.
-    _, first_pos, comp = np.unique(comp, return_index=True, return_inverse=True)
-    order = np.argsort(first_pos, kind="stable")
-    rank = np.empty_like(order)
+    # Points are in raster order, so a component's first occurrence in comp is its first point.
+    first = np.full(n_labels, comp.size, dtype=np.intp)
+    np.minimum.at(first, comp, np.arange(comp.size))
+    present = np.flatnonzero(first < comp.size)
+    order = present[np.argsort(first[present], kind="stable")]
+    rank = np.full(n_labels, _NO_CLUSTER, dtype=np.intp)
     rank[order] = np.arange(order.size)
-    core_cluster = rank[comp.ravel()]
-    cluster_image = core_idx[first_pos[order]] // (H * W)
+    cluster = np.full(idx.size, _NO_CLUSTER, dtype=np.intp)
+    cluster[core] = rank[comp]
+    cluster_image = idx[core][first[order]] // (H * W)
     clusters_per_image = np.bincount(cluster_image, minlength=B).astype(np.intp)
 
-    # Border points: non-core mask pixels; each takes the lowest cluster number in its footprint.
-    other_idx = np.flatnonzero(m & ~core)
-    if other_idx.size:
-        rank_img = np.full((B, Hp, Wp), _NO_CLUSTER, dtype=np.int32)
-        b, rem = np.divmod(core_idx, H * W)
-        rr, cc = np.divmod(rem, W)
-        rank_img[b, rr + r, cc + r] = core_cluster
-        b, rem = np.divmod(other_idx, H * W)
-        rr, cc = np.divmod(rem, W)
-        base = (b * Hp + rr + r) * Wp + (cc + r)
-        flat_off = offsets[:, 0] * Wp + offsets[:, 1]
-        reach = rank_img.ravel()[base[:, None] + flat_off[None, :]].min(axis=1)
-        is_border = reach != _NO_CLUSTER
-        border_idx = other_idx[is_border]
-        border_cluster = reach[is_border].astype(np.intp)
-        point_index = np.concatenate([core_idx, border_idx])
-        point_cluster = np.concatenate([core_cluster, border_cluster])
-        sort = np.argsort(point_index, kind="stable")
-        point_index, point_cluster = point_index[sort], point_cluster[sort]
-    else:
-        point_index, point_cluster = core_idx, core_cluster
-    return point_index.astype(np.intp), point_cluster.astype(np.intp), clusters_per_image
+    # Border points: non-core points; each takes the lowest cluster number in its footprint
+    # (no core point there: the label image holds 0, whose rank is "none").
+    other = np.flatnonzero(~core)
+    if other.size:
+        other_base = base[other]
+        reach = np.full(other.size, _NO_CLUSTER, dtype=np.intp)
+        for off in flat_off:
+            np.minimum(reach, rank[labels[other_base + off]], out=reach)
+        cluster[other] = reach
+    keep = cluster != _NO_CLUSTER
+    return idx[keep].astype(np.intp), cluster[keep], clusters_per_image
 
 
-def _footprint_sum(
-    padded: NDArray[np.uint8], offsets: NDArray[np.intp], r: int, H: int, W: int
-) -> NDArray[np.int32]:
-    """Number of mask pixels in each pixel's footprint; shape (B, H, W)."""
-    B = padded.shape[0]
-    if len(offsets) == (2 * r + 1) ** 2:
-        # A full square footprint is separable: two passes of running sums.
-        rows = padded[:, 0:H, :].astype(np.int32)
-        for d in range(1, 2 * r + 1):
-            rows += padded[:, d : d + H, :]
-        out = rows[:, :, 0:W].copy()
-        for d in range(1, 2 * r + 1):
-            out += rows[:, :, d : d + W]
-        return out
-    out = np.zeros((B, H, W), dtype=np.int32)
-    for dr, dc in offsets:
-        out += padded[:, r + dr : r + dr + H, r + dc : r + dc + W]
-    return out
+def _component_image(
+    padded: NDArray[np.uint8],
+    core_base: NDArray[np.intp],
+    offsets: NDArray[np.intp],
+    r: int,
+    shape: tuple[int, int, int],
+) -> tuple[NDArray[np.int32], int]:
+    """Connected components of the core points, as a label image of the padded frame.
+
+    Parameters
+    ----------
+    padded : ndarray, shape (B * Hp * Wp,), uint8
+        Scratch buffer of the padded frame (overwritten).
+    core_base : ndarray, shape (n,), int
+        Flat padded positions of the core points.
+    offsets : ndarray, shape (k, 2), int
+        The footprint.
+    r : int
+        Its radius (the padding).
+    shape : (B, Hp, Wp)
+        The padded frame.
+
+    Returns
+    -------
+    labels : ndarray, shape (B * Hp * Wp,), int32
+        Component of each position, 1.. (ids arbitrary); 0 where there is no core point.
+    n_labels : int
+        One more than the largest id.
+    """
+    B, Hp, Wp = shape
+    padded[:] = 0
+    padded[core_base] = 1
+    full = len(offsets) == 9 and r == 1
+    plus = len(offsets) == 5 and r == 1
+    if full or plus:
+        import cv2
+
+        # The images, stacked vertically, stay apart: each has r >= 1 empty rows above and below.
+        n, labels = cv2.connectedComponents(
+            padded.reshape(B * Hp, Wp), connectivity=8 if full else 4, ltype=cv2.CV_32S
+        )
+        return labels.reshape(-1), int(n)
+    H, W = Hp - 2 * r, Wp - 2 * r
+    core = padded.reshape(B, Hp, Wp)[:, r : Hp - r, r : Wp - r].astype(bool)
+    b, rem = np.divmod(core_base, Hp * Wp)
+    rr, cc = np.divmod(rem, Wp)
+    core_idx = (b * H + rr - r) * W + (cc - r)
+    comp = _components(core, core_idx, offsets, r)
+    labels = np.zeros(B * Hp * Wp, dtype=np.int32)
+    labels[core_base] = comp + 1
+    return labels, int(comp.max()) + 2
 
 
 def _components(

@@ -190,7 +190,7 @@ class DepthPoseEstimator:
         """
         import torch
 
-        from handctl.perception.confidence import ambiguity, joint_confidences
+        from handctl.perception.confidence import ambiguity, heatmap_alphas
         from handctl.perception.network import aggregate
 
         if hints_Sc is not None and len(hints_Sc) != len(frames):
@@ -209,11 +209,15 @@ class DepthPoseEstimator:
                 joints_n = aggregate(out, x, self.config).cpu().numpy()
                 # Heatmaps are non-negative by construction (their targets are); the network's
                 # small negative ripples would otherwise read as background clutter to f_bbg.
-                heat = out["heat2d"].float().clamp_min(0.0).pow(self.heatmap_power).cpu().numpy()
+                heat = out["heat2d"].float().clamp_min(0.0)
+                if self.heatmap_power != 1.0:
+                    heat = heat.pow(self.heatmap_power)
+                heat = heat.cpu().numpy()
+            # The confidences of all the batch's maps in one vectorised pass.
+            alphas = heatmap_alphas(heat)
             for k, i in enumerate(found):
                 crop = crops[i][0]
-                alpha, _features = joint_confidences(heat[k])
-                alpha = np.asarray(alpha, dtype=np.float64)
+                alpha = alphas[k]
                 results[i] = DepthPose(
                     joints_Sc=crop.to_camera(joints_n[k]),
                     heatmaps=heat[k],

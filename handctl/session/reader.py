@@ -9,6 +9,12 @@ is worse than a clear refusal.
 Per-topic statistics (count, first and last log time, gaps) come from the Message Index records
 after each chunk, so :meth:`SessionReader.topics` and :meth:`SessionReader.log_times` do not
 decompress any data. Files without message indexes (other writers) fall back to one scan.
+
+Samples of an indexed file are read through the same indexes: only the chunks that hold a
+wanted topic are read, each is decompressed once (a helper thread decompresses the next ones
+while the caller works: zstd releases the GIL), and only the wanted messages are parsed, at the
+offsets the index gives. The order is the MCAP library's log-time order (log time, then
+position in the file). Other files go through the MCAP library's reader.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ import json
 import os
 import struct
 from collections.abc import Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -26,7 +33,7 @@ from typing import Any, BinaryIO, NamedTuple
 import numpy as np
 from mcap.exceptions import McapError
 from mcap.reader import SeekingReader
-from mcap.records import Channel, Schema
+from mcap.records import Channel, ChunkIndex, Schema
 from mcap.summary import Summary
 
 from handctl.errors import HandctlError, SessionFormatError
@@ -38,6 +45,18 @@ __all__ = ["Sample", "SessionReader", "TopicInfo"]
 
 _FOOTER_SIZE = 1 + 8 + 8 + 8 + 4
 _INDEX_RECORD = struct.Struct("<BQHI")
+# Message record: opcode, length, channel id, sequence, log time, publish time; then the data.
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+_MESSAGE_OPCODE = 0x05
+# Chunks decompressed ahead of the one being read (bounds the memory to a few MiB).
+_PREFETCH_CHUNKS = 4
+
+
+class _ChunkMessages(NamedTuple):
+    """One chunk's message index, per channel: log times (int64) and record offsets (uint64)."""
+
+    times: dict[int, np.ndarray]
+    offsets: dict[int, np.ndarray]
 
 
 class Sample(NamedTuple):
@@ -94,6 +113,7 @@ class SessionReader:
         self._mcap: SeekingReader | None = None
         self._summary: Summary | None = None
         self._log_times: dict[str, np.ndarray] | None = None
+        self._chunk_messages: list[_ChunkMessages] | None = None
 
     # --- lifecycle ----------------------------------------------------------------------------
 
@@ -128,6 +148,7 @@ class SessionReader:
         if self._file is not None:
             self._file.close()
         self._file, self._mcap, self._summary, self._log_times = None, None, None, None
+        self._chunk_messages = None
 
     def __enter__(self) -> SessionReader:
         return self.open()
@@ -229,8 +250,8 @@ class SessionReader:
                 c.message_index_length > 0 for c in summary.chunk_indexes
             )
             if indexed:
-                for chunk in summary.chunk_indexes:
-                    for channel_id, times in self._chunk_log_times(chunk).items():
+                for chunk_messages in self._message_indexes():
+                    for channel_id, times in chunk_messages.times.items():
                         per_channel.setdefault(channel_id, []).append(times)
             else:
                 # No message indexes (another writer, or unchunked): one pass over the data.
@@ -249,26 +270,45 @@ class SessionReader:
         self._log_times = out
         return out
 
-    def _chunk_log_times(self, chunk: Any) -> dict[int, np.ndarray]:
+    def _indexed(self) -> bool:
+        """Whether every chunk has message indexes (the files handctl writes)."""
+        _, summary = self._require()
+        return bool(summary.chunk_indexes) and all(
+            c.message_index_length > 0 for c in summary.chunk_indexes
+        )
+
+    def _message_indexes(self) -> list[_ChunkMessages]:
+        """The message index of every chunk (summary order), read once per open file."""
+        if self._chunk_messages is None:
+            _, summary = self._require()
+            self._chunk_messages = [self._chunk_index(c) for c in summary.chunk_indexes]
+        return self._chunk_messages
+
+    def _chunk_index(self, chunk: ChunkIndex) -> _ChunkMessages:
         assert self._file is not None
         # The spec puts a chunk's message indexes right after it; the offsets say exactly where.
         start = min(chunk.message_index_offsets.values(), default=0) or (
             chunk.chunk_start_offset + chunk.chunk_length
         )
-        self._file.seek(start)
-        data = self._file.read(chunk.message_index_length)
-        out: dict[int, np.ndarray] = {}
+        data = os.pread(self._file.fileno(), chunk.message_index_length, start)
+        times: dict[int, np.ndarray] = {}
+        offsets: dict[int, np.ndarray] = {}
         pos = 0
         while pos + _INDEX_RECORD.size <= len(data):
             opcode, length, channel_id, pairs_length = _INDEX_RECORD.unpack_from(data, pos)
-            if opcode != 0x07 or pos + 9 + length > len(data):
+            if (
+                opcode != 0x07
+                or pos + 9 + length > len(data)
+                or pos + _INDEX_RECORD.size + pairs_length > len(data)
+            ):
                 raise SessionFormatError(f"{self._path.name} has a damaged message index")
             pairs = np.frombuffer(
-                data, dtype="<u8", count=pairs_length // 8, offset=pos + _INDEX_RECORD.size
+                data, dtype="<u8", count=pairs_length // 16 * 2, offset=pos + _INDEX_RECORD.size
             )
-            out[channel_id] = pairs[0::2].astype(np.int64)
+            times[channel_id] = pairs[0::2].astype(np.int64)
+            offsets[channel_id] = pairs[1::2].astype(np.int64)
             pos += 9 + length
-        return out
+        return _ChunkMessages(times, offsets)
 
     def metadata(self) -> dict[str, dict[str, str]]:
         """Every metadata record by name (if a name repeats, the last record wins)."""
@@ -344,6 +384,164 @@ class SessionReader:
         return self._iter_samples(mcap, wanted, start_ns, end_ns)
 
     def _iter_samples(
+        self, mcap: SeekingReader, topics: list[str], start_ns: int | None, end_ns: int | None
+    ) -> Iterator[Sample]:
+        summary = self._summary
+        assert summary is not None
+        compressions = {c.compression for c in summary.chunk_indexes}
+        if self._indexed() and compressions <= {"", "zstd"}:
+            try:
+                plan = self._plan(topics, start_ns, end_ns)
+            except (struct.error, ValueError, OSError) as exc:
+                raise SessionFormatError(f"{self._path.name} is damaged: {exc}") from None
+            return self._iter_indexed(*plan)
+        return self._iter_library(mcap, topics, start_ns, end_ns)
+
+    def _plan(
+        self, topics: list[str], start_ns: int | None, end_ns: int | None
+    ) -> tuple[list[ChunkIndex], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Which messages to read, in order: chunk number, record offset, channel, log time."""
+        _, summary = self._require()
+        by_topic = self._channels_by_topic()
+        wanted = {c.id for t in topics for c in by_topic[t]}
+        chunks: list[ChunkIndex] = []
+        parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+        for chunk, index in zip(summary.chunk_indexes, self._message_indexes(), strict=True):
+            if start_ns is not None and chunk.message_end_time < start_ns:
+                continue
+            if end_ns is not None and chunk.message_start_time >= end_ns:
+                continue
+            for channel_id in wanted & index.times.keys():
+                t = index.times[channel_id]
+                keep = np.ones(t.shape, dtype=bool)
+                if start_ns is not None:
+                    keep &= t >= start_ns
+                if end_ns is not None:
+                    keep &= t < end_ns
+                if not keep.any():
+                    continue
+                n = int(keep.sum())
+                parts.append(
+                    (
+                        t[keep],
+                        np.full(n, len(chunks), dtype=np.int64),
+                        index.offsets[channel_id][keep],
+                        np.full(n, channel_id, dtype=np.int64),
+                    )
+                )
+            if parts and parts[-1][1][0] == len(chunks):
+                chunks.append(chunk)
+        if not parts:
+            empty = np.empty(0, dtype=np.int64)
+            return chunks, empty, empty, empty, empty
+        t, chunk_no, offset, channel = (np.concatenate(x) for x in zip(*parts, strict=True))
+        # The MCAP library's order: log time, then the chunk's place in the file, then the
+        # record's place in the chunk.
+        chunk_start = np.array([c.chunk_start_offset for c in chunks], dtype=np.int64)
+        order = np.lexsort((offset, chunk_start[chunk_no], t))
+        return chunks, chunk_no[order], offset[order], channel[order], t[order]
+
+    def _read_chunk(self, chunk: ChunkIndex, fd: int) -> bytes:
+        """The records of one chunk, decompressed."""
+        import zstandard
+
+        # The compressed records end the chunk record.
+        start = chunk.chunk_start_offset + chunk.chunk_length - chunk.compressed_size
+        raw = os.pread(fd, chunk.compressed_size, start)
+        if len(raw) != chunk.compressed_size:
+            raise SessionFormatError(f"{self._path.name} is truncated inside a chunk")
+        if chunk.compression == "":
+            return raw
+        try:
+            data = zstandard.ZstdDecompressor().decompress(
+                raw, max_output_size=chunk.uncompressed_size
+            )
+        except zstandard.ZstdError as exc:
+            raise SessionFormatError(f"{self._path.name} has a corrupt chunk: {exc}") from None
+        if len(data) != chunk.uncompressed_size:
+            raise SessionFormatError(f"{self._path.name} has a corrupt chunk (wrong size)")
+        return data
+
+    def _iter_indexed(
+        self,
+        chunks: list[ChunkIndex],
+        chunk_no: np.ndarray,
+        offset: np.ndarray,
+        channel: np.ndarray,
+        log_time: np.ndarray,
+    ) -> Iterator[Sample]:
+        if chunk_no.size == 0:
+            return
+        assert self._file is not None and self._summary is not None
+        fd = self._file.fileno()
+        summary = self._summary
+        kinds: dict[int, tuple[str, str]] = {}
+        for channel_id in np.unique(channel).tolist():
+            c = summary.channels[channel_id]
+            kinds[channel_id] = (c.topic, self._type_name(c))
+        # Chunks in the order they are first needed, and each one's last message.
+        need, first = np.unique(chunk_no, return_index=True)
+        need = need[np.argsort(first)].tolist()
+        last = np.zeros(len(chunks), dtype=np.int64)
+        last[chunk_no] = np.arange(chunk_no.size)
+        last_use = last.tolist()
+        live: dict[int, memoryview] = {}
+        pending: dict[int, Future[bytes]] = {}
+        ahead = 0  # next position in `need` to submit
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="handctl-read")
+        name = self._path.name
+        try:
+            for i, (k, off, ch, t) in enumerate(
+                zip(
+                    chunk_no.tolist(),
+                    offset.tolist(),
+                    channel.tolist(),
+                    log_time.tolist(),
+                    strict=True,
+                )
+            ):
+                data = live.get(k)
+                if data is None:
+                    while ahead < len(need) and len(pending) < _PREFETCH_CHUNKS:
+                        n = need[ahead]
+                        pending[n] = pool.submit(self._read_chunk, chunks[n], fd)
+                        ahead += 1
+                    data = memoryview(pending.pop(k).result())
+                    live[k] = data
+                if off + _MESSAGE_HEAD.size > len(data):
+                    raise SessionFormatError(f"{name} has a message index past its chunk")
+                opcode, length, rec_channel, _seq, rec_time, _pub = _MESSAGE_HEAD.unpack_from(
+                    data, off
+                )
+                end = off + 9 + length
+                if (
+                    opcode != _MESSAGE_OPCODE
+                    or rec_channel != ch
+                    or rec_time != t
+                    or end > len(data)
+                    or length < _MESSAGE_HEAD.size - 9
+                ):
+                    raise SessionFormatError(
+                        f"{name} is damaged: its message index does not match chunk data"
+                    )
+                topic, type_name = kinds[ch]
+                try:
+                    value = decode(type_name, data[off + _MESSAGE_HEAD.size : end], t)
+                except SessionFormatError as exc:
+                    raise SessionFormatError(f"{name}, topic {topic} at {t} ns: {exc}") from None
+                if last_use[k] == i:
+                    del live[k]
+                yield Sample(topic, t, value)
+        except HandctlError:
+            raise
+        except (struct.error, ValueError, EOFError, OSError) as exc:
+            raise SessionFormatError(f"{name} is damaged: {exc}") from None
+        finally:
+            for future in pending.values():
+                future.cancel()
+            pool.shutdown(wait=True)
+
+    def _iter_library(
         self, mcap: SeekingReader, topics: list[str], start_ns: int | None, end_ns: int | None
     ) -> Iterator[Sample]:
         messages = mcap.iter_messages(
