@@ -23,7 +23,12 @@ Per stream, in capture order:
 * **Depth frame**: the depth-to-pose network (:class:`~handctl.perception.estimator.
   DepthPoseEstimator`) runs on frames in batches of ``depth_batch`` (1 for live use: each frame
   as it comes); a frame holds the queue until its batch ran, so batching changes when results
-  come out, never what they are. When a hand is found and the hand is not ambiguous, the mean of
+  come out, never what they are. With batches of more than one frame (replay) the network runs
+  in a helper thread while the engine goes on with the other streams (torch and most of numpy
+  release the GIL, so a second core does the network's work): the queue is drained afterwards
+  exactly as it would have been had the batch run at once (same horizons, same order), so the
+  estimates are the same, only returned by a later :meth:`FusionEngine.push`. The glove
+  model's batches go the same way. When a hand is found and the hand is not ambiguous, the mean of
   the two depth wrist nodes is the EKF's camera measurement (Eq. 25) at the frame's capture time,
   with ``alpha`` the smaller of the two wrist nodes' confidences. Local fusion of the frame
   (:func:`~handctl.fusion.local.fuse_local`) waits for the next glove reading, so that the glove
@@ -47,7 +52,9 @@ from __future__ import annotations
 import heapq
 import itertools
 import math
-from collections.abc import Sequence
+from collections import deque
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Protocol
 
@@ -94,6 +101,8 @@ _NS = 1_000_000_000
 _IMU_TOPIC_LOCATION: dict[str, str] = {IMU_TOPICS[loc]: loc for loc in LOCATIONS}
 # Event order at equal capture times: IMUs first (the filter is at t), then camera, then glove.
 _IMU, _CAMERA, _GLOVE = 0, 1, 2
+# Depth batches running in the helper thread at most; the engine waits for the oldest beyond.
+_MAX_INFLIGHT = 2
 
 
 class GlovePredictor(Protocol):
@@ -125,6 +134,12 @@ class StreamLatencies:
                 raise ConfigError(f"StreamLatencies.{name} must be in [0, 1) s, got {value!r}")
 
 
+def _default_local_params() -> LocalFusionParams:
+    from handctl.fusion.error_model import load_error_model
+
+    return LocalFusionParams(error_model=load_error_model())
+
+
 @dataclass(frozen=True)
 class FusionParams:
     """Engine settings.
@@ -137,16 +152,18 @@ class FusionParams:
         How long past its capture time a sample waits for earlier captures of slower streams,
         s; must exceed the largest latency difference plus its jitter (camera 25 ms ± 3 ms).
     depth_batch : int
-        Depth frames per network call; 1 for live use.
+        Depth frames per network call; 1 for live use (in the caller's thread), more for a
+        replay (the calls then run in the engine's helper thread).
     glove_batch : int
-        Glove readings per glove-model call; 1 for live use.
+        Glove readings per glove-model call; 1 for live use, more for a replay (likewise).
     imu_group_s : float
         IMU samples of different IMUs whose capture times lie within this are one EKF step, s.
     glove_max_gap_s : float
         A camera frame is merged with the glove pose interpolated between the readings around
         it when they are at most this far apart, else with the nearer one, s.
     local : LocalFusionParams
-        Choices of the local fusion.
+        Choices of the local fusion; by default its angles are merged by the shipped error model
+        (:func:`handctl.fusion.error_model.load_error_model`, fitted on training subjects only).
     """
 
     latencies: StreamLatencies = field(default_factory=StreamLatencies)
@@ -155,7 +172,7 @@ class FusionParams:
     glove_batch: int = 32
     imu_group_s: float = 0.005
     glove_max_gap_s: float = 0.05
-    local: LocalFusionParams = field(default_factory=LocalFusionParams)
+    local: LocalFusionParams = field(default_factory=_default_local_params)
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.reorder_window_s) and self.reorder_window_s >= 0):
@@ -278,6 +295,7 @@ class _GloveReading:
     channels: np.ndarray
     angles: FloatArray | None = None
     done: bool = False
+    ready_push: int | None = None  # the push whose glove batch holds the reading (run or running)
 
 
 @dataclass
@@ -287,6 +305,7 @@ class _Frame:
     t_ns: int
     depth_mm: np.ndarray | None
     pose: Any = None
+    ready_push: int | None = None  # the push whose depth batch holds the frame (run or running)
     # Filled when the frame is fused into the EKF (capture order).
     p_Sc: FloatArray | None = None
     p_G: FloatArray | None = None
@@ -339,6 +358,13 @@ class FusionEngine:
         self._waiting: list[_Frame] = []  # fused into the EKF, waiting for the next glove reading
         self._last_t_ns: int | None = None
         self._counts = {"imu": 0, "glove": 0, "camera": 0, "ignored": 0}
+        # Deferred draining: every push's horizon, drained in order as far as the depth
+        # batches running in the helper thread allow (see the module docstring).
+        self._push_no = 0
+        self._horizons: deque[tuple[int, int | None]] = deque()
+        # Batches handed to the helper thread, oldest first, with what takes their result.
+        self._inflight: deque[tuple[Future[Any], Callable[[Any], None]]] = deque()
+        self._pool: ThreadPoolExecutor | None = None
 
     # -- read-only views ---------------------------------------------------------------------
     @property
@@ -378,6 +404,7 @@ class FusionEngine:
         if not isinstance(log_time_ns, int | np.integer) or isinstance(log_time_ns, bool):
             raise ShapeError(f"log_time_ns must be an integer (ns), got {log_time_ns!r}")
         log = int(log_time_ns)
+        self._push_no += 1
         if self._depth_due_ns is not None and log > self._depth_due_ns:
             self._run_depth()
         if topic in _IMU_TOPIC_LOCATION:
@@ -408,31 +435,68 @@ class FusionEngine:
                 self._run_depth()
         else:
             self._counts["ignored"] += 1
-            return []
+            return self._drain_pending() if self._horizons else []
         if self._latest_log_ns is None or log > self._latest_log_ns:
             self._latest_log_ns = log
-        return self._drain(self._latest_log_ns - self._window_ns)
+        self._horizons.append((self._push_no, self._latest_log_ns - self._window_ns))
+        return self._drain_pending()
 
     def flush(self) -> list[FusedEstimate]:
         """Run the network on pending frames and process everything queued (end of a replay)."""
+        self._push_no += 1
         self._run_depth()
         self._run_glove()
-        out = self._drain(None)
+        self._resolve(wait=True)
+        out = self._drain_pending()
+        out += self._drain(None, self._push_no)[0]
         # Frames after the last glove reading are merged with the last glove pose.
         out += self._merge_waiting(None, final=True)
+        if self._pool is not None:
+            self._pool.shutdown(wait=False)
+            self._pool = None
         return out
 
     # -- queue ---------------------------------------------------------------------------------
     def _enqueue(self, t_ns: int, kind: int, payload: Any) -> None:
         heapq.heappush(self._queue, (t_ns, kind, next(self._seq), payload))
 
-    def _drain(self, horizon_ns: int | None) -> list[FusedEstimate]:
+    def _drain_pending(self) -> list[FusedEstimate]:
+        """Drain the queue at each recorded push's horizon, oldest first, until a frame's batch
+        is still running in the helper thread."""
+        out: list[FusedEstimate] = []
+        while self._horizons:
+            push_no, horizon = self._horizons[0]
+            new, blocked = self._drain(horizon, push_no)
+            out += new
+            if blocked:
+                break
+            self._horizons.popleft()
+        return out
+
+    def _drain(self, horizon_ns: int | None, push_no: int) -> tuple[list[FusedEstimate], bool]:
+        """Process the queue up to ``horizon_ns`` as it stood after push ``push_no``.
+
+        Returns the estimates and whether it stopped at a frame whose batch is still running
+        (then it is to be called again with the same arguments).
+        """
         out: list[FusedEstimate] = []
         q = self._queue
         while q and (horizon_ns is None or q[0][0] <= horizon_ns):
             t_ns, kind, _, payload = q[0]
-            if (kind == _CAMERA and payload.pose is None) or (kind == _GLOVE and not payload.done):
-                break  # its batch has not run yet: later samples wait for it
+            if kind == _CAMERA:
+                if payload.ready_push is None or payload.ready_push > push_no:
+                    break  # its batch had not run by then: later samples wait for it
+                if payload.pose is None:
+                    self._resolve(wait=False)
+                    if payload.pose is None:
+                        return out, True
+            elif kind == _GLOVE:
+                if payload.ready_push is None or payload.ready_push > push_no:
+                    break
+                if not payload.done:
+                    self._resolve(wait=False)
+                    if not payload.done:
+                        return out, True
             heapq.heappop(q)
             if self._last_t_ns is not None and t_ns < self._last_t_ns:
                 # Later than the reorder window allows: fold it in at the current time.
@@ -454,7 +518,7 @@ class FusionEngine:
                 self._on_camera(payload)
             else:
                 out += self._on_glove(t_ns, payload)
-        return out
+        return out, False
 
     # -- streams -------------------------------------------------------------------------------
     def _on_imu(self, t_ns: int, group: dict[str, ImuReading]) -> None:
@@ -475,17 +539,45 @@ class FusionEngine:
                 f"depth frames arrived without intrinsics (topic {DEPTH_INFO}); cannot run the "
                 "depth network"
             )
-        est = self._setup.depth_estimator
         images = [f.depth_mm for f in frames]
-        if hasattr(est, "estimate_batch"):
-            poses = est.estimate_batch(images, self._intrinsics)
-        else:
-            poses = [est.estimate(image, self._intrinsics) for image in images]
-        for f, pose in zip(frames, poses, strict=True):
-            f.pose = pose
-            f.depth_mm = None  # the image is not needed any more
+        for f in frames:
+            f.ready_push = self._push_no
+            f.depth_mm = None  # the batch holds the images now
         self._pending_depth = []
         self._depth_due_ns = None
+        if self._setup.params.depth_batch == 1:
+            # Live use: each frame's pose at once, no hand-off to a thread.
+            self._assign(frames, _estimate(self._setup.depth_estimator, images, self._intrinsics))
+            return
+        est, intr = self._setup.depth_estimator, self._intrinsics
+        self._submit(
+            lambda: _estimate(est, images, intr), lambda poses: self._assign(frames, poses)
+        )
+
+    def _submit(self, work: Callable[[], Any], take: Callable[[Any], None]) -> None:
+        """Run ``work`` in the helper thread; ``take`` its result when it is resolved."""
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="handctl-fusion")
+        self._inflight.append((self._pool.submit(work), take))
+        if len(self._inflight) > _MAX_INFLIGHT:
+            self._resolve(wait=False, keep=_MAX_INFLIGHT)
+
+    def _resolve(self, *, wait: bool, keep: int = 0) -> None:
+        """Hand the results of finished batches on, in submission order; with ``wait`` (or
+        beyond ``keep`` batches still running) wait for them."""
+        while self._inflight:
+            future, take = self._inflight[0]
+            if not (wait or len(self._inflight) > keep or future.done()):
+                return
+            self._inflight.popleft()
+            take(future.result())
+
+    @staticmethod
+    def _assign(frames: list[_Frame], poses: Sequence[Any]) -> None:
+        if len(poses) != len(frames):
+            raise ShapeError(f"depth estimator gave {len(poses)} poses for {len(frames)} frames")
+        for f, pose in zip(frames, poses, strict=True):
+            f.pose = pose
 
     def _run_glove(self) -> None:
         readings = self._pending_glove
@@ -494,10 +586,19 @@ class FusionEngine:
         widths = {r.channels.shape for r in readings}
         if len(widths) != 1:
             raise ShapeError(f"glove readings with differing channel counts {sorted(widths)}")
-        angles = np.asarray(
-            self._setup.glove_model.predict(np.stack([r.channels for r in readings])),
-            dtype=np.float64,
-        )
+        for r in readings:
+            r.ready_push = self._push_no
+        self._pending_glove = []
+        model = self._setup.glove_model
+        channels = np.stack([r.channels for r in readings])
+        if self._setup.params.glove_batch == 1:
+            self._take_angles(readings, model.predict(channels))
+            return
+        self._submit(lambda: model.predict(channels), lambda a: self._take_angles(readings, a))
+
+    @staticmethod
+    def _take_angles(readings: list[_GloveReading], predicted: Any) -> None:
+        angles = np.asarray(predicted, dtype=np.float64)
         if angles.shape != (len(readings), N_ANGLES):
             raise ShapeError(
                 f"glove model returned shape {angles.shape}, expected ({len(readings)}, 21)"
@@ -505,7 +606,6 @@ class FusionEngine:
         for r, a in zip(readings, angles, strict=True):
             r.angles = a if np.isfinite(a).all() else None
             r.done = True
-        self._pending_glove = []
 
     def _on_camera(self, frame: _Frame) -> None:
         ekf = self._ekf
@@ -648,6 +748,13 @@ class FusionEngine:
             hand_mode=res.hand_mode,
             glove_angles=g,
         )
+
+
+def _estimate(est: Any, images: list[np.ndarray], intrinsics: CameraIntrinsics) -> list[Any]:
+    """Depth poses of a batch of frames (``estimate_batch``, else one ``estimate`` each)."""
+    if hasattr(est, "estimate_batch"):
+        return list(est.estimate_batch(images, intrinsics))
+    return [est.estimate(image, intrinsics) for image in images]
 
 
 def _typed(sample: Any, cls: type, topic: str) -> Any:

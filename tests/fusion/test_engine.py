@@ -27,6 +27,7 @@ from handctl.fusion.engine import (
     StreamLatencies,
 )
 from handctl.fusion.global_ekf import BodyCalibration, chain_position_Sc
+from handctl.fusion.local import LocalFusionParams
 from handctl.perception.confidence import ambiguity
 from handctl.session.samples import (
     CameraInfoSample,
@@ -164,6 +165,9 @@ def run(
 
 
 def make_setup(times: dict[int, float], **params: Any) -> FusionSetup:
+    # The paper's α rule, which these constructed streams (depth right, glove biased) test;
+    # the shipped error model would weigh them by the training subjects' statistics instead.
+    params.setdefault("local", LocalFusionParams())
     return FusionSetup(
         calibration=CAL,
         hand_shape=SHAPE,
