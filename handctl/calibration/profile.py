@@ -56,7 +56,7 @@ def _typed(subject: str, step: str, make: Any, table: dict[str, Any]) -> Any:
         return make(table)
     except CalibrationError as exc:
         raise CalibrationError(f"profile of {subject!r}, [{step}]: {exc}") from None
-    except (KeyError, TypeError, ValueError, IndexError) as exc:
+    except (KeyError, TypeError, ValueError, IndexError, AttributeError, OverflowError) as exc:
         raise CalibrationError(f"profile of {subject!r}, [{step}] is malformed: {exc!r}") from None
 
 
@@ -230,16 +230,18 @@ class CalibrationProfile:
         profile, so the result carries only its final state."""
         from handctl.calibration.segments import SegmentCalibration
 
-        table = self._table("segments")
-        if "history" not in table and "lengths_m" in table and "std_m" in table:
-            lengths = table["lengths_m"]
-            std = table["std_m"]
-            table["history"] = {
-                "updates": [table.get("n_updates", 0)],
-                "mean_m": [[lengths[k] for k in sorted(lengths)]],
-                "std_m": [[std[k] for k in sorted(std)]],
-            }
-        return _typed(self.subject, "segments", SegmentCalibration.from_dict, table)
+        def make(table: dict[str, Any]) -> SegmentCalibration:
+            if "history" not in table and "lengths_m" in table and "std_m" in table:
+                lengths = table["lengths_m"]
+                std = table["std_m"]
+                table["history"] = {
+                    "updates": [table.get("n_updates", 0)],
+                    "mean_m": [[lengths[k] for k in sorted(lengths)]],
+                    "std_m": [[std[k] for k in sorted(std)]],
+                }
+            return SegmentCalibration.from_dict(table)
+
+        return _typed(self.subject, "segments", make, self._table("segments"))
 
     def refined(self) -> Mapping[str, Any] | None:
         """The ``segments.refined`` table (lengths, mountings and IMU headings refined jointly
@@ -258,7 +260,7 @@ class CalibrationProfile:
         if refined is not None:
             try:
                 return SegmentLengths(**{k: float(v) for k, v in refined["lengths_m"].items()})
-            except (KeyError, TypeError, ValueError, HandctlError) as exc:
+            except (KeyError, TypeError, ValueError, AttributeError, HandctlError) as exc:
                 raise CalibrationError(
                     f"profile of {self.subject!r}, [segments.refined] is malformed: {exc}"
                 ) from None
@@ -275,7 +277,7 @@ class CalibrationProfile:
             try:
                 for loc, q in refined["mounts_q_B_S"].items():
                     mounts[loc] = matrix_from_quaternion(np.asarray(q, dtype=np.float64))
-            except (TypeError, ValueError, HandctlError) as exc:
+            except (TypeError, ValueError, AttributeError, HandctlError) as exc:
                 raise CalibrationError(
                     f"profile of {self.subject!r}, [segments.refined] mountings: {exc}"
                 ) from None

@@ -52,6 +52,8 @@ def _mutate(data: dict[str, Any], path: tuple[Any, ...], value: Any) -> None:
     node = data
     for key in path[:-1]:
         node = node[key]
+    if isinstance(node, dict) and not isinstance(path[-1], str):
+        return  # an earlier mutation turned a list into a table: TOML keys are strings
     if value is None:
         del node[path[-1]]
     else:
