@@ -9,7 +9,8 @@ from mcap.reader import make_reader
 
 from takes import record
 
-VOLATILE = {("session", "started_at_ns"), ("recording", "wall_s")}
+# Timing of the host, not content of the take.
+VOLATILE = {("session", "started_at_ns"), ("recording", "wall_s"), ("recording", "queue_peak")}
 
 
 def content(path: Path) -> tuple[dict[str, str], dict[tuple[str, str], str]]:
