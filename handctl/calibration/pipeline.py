@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import csv
 import io
+import os
 import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -167,8 +168,14 @@ class _Context:
                 if self.progress is not None:
                     self.progress(f"depth poses {path.name}", done, total)
 
+            # One worker per core: the network and the heatmap confidences run in parallel
+            # batches (the board views share the cores while they last).
             self._tracks[path] = estimate_depth_track(
-                path, self.estimator, every=self.every, progress=report
+                path,
+                self.estimator,
+                every=self.every,
+                progress=report,
+                workers=max(1, min(4, os.cpu_count() or 1)),
             )
         return self._tracks[path]
 
@@ -446,18 +453,11 @@ def _run_steps(
         if name == "npose":
             tables[name], line = _run_npose(ctx, mixed)
         elif name == "camera_imu" and board is not None:
-            # Depth poses first, while the board views are still being read; leave the board
-            # thread a core (torch would otherwise spread over all of them and both slow down).
-            import torch
-
+            # Depth poses first, while the board views are still being read (each depth worker
+            # runs one torch thread, so the board thread's OpenCV work gets its share).
             t_track = time.perf_counter()
-            threads = torch.get_num_threads()
-            torch.set_num_threads(max(1, threads - 1))
-            try:
-                for path in ctx.body_sessions("segments", mixed=mixed):
-                    ctx.track(path)
-            finally:
-                torch.set_num_threads(threads)
+            for path in ctx.body_sessions("segments", mixed=mixed):
+                ctx.track(path)
             run.timings_s["depth_poses"] = time.perf_counter() - t_track
             tables[name], line, elapsed = board.result()
             run.timings_s[name] = elapsed

@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from handctl.errors import HandctlError, SessionFormatError
+from handctl.errors import HandctlError, SessionFormatError, ShapeError
 from handctl.geometry.camera import CameraIntrinsics
 from handctl.session.reader import SessionReader
 from handctl.session.samples import CameraInfoSample, DepthImage
@@ -259,6 +259,7 @@ def estimate_depth_track(
     frames: int | None = None,
     batch_size: int = 16,
     progress: Callable[[float, float], None] | None = None,
+    workers: int = 1,
 ) -> DepthTrack:
     """Run the depth-to-pose estimator over a session's depth frames.
 
@@ -274,12 +275,17 @@ def estimate_depth_track(
         Frames per network call (same intrinsics within a batch).
     progress : callable, optional
         ``progress(done_s, total_s)`` in seconds of the take.
+    workers : int
+        Batches estimated at once, each in its own thread with one torch thread (the network,
+        OpenCV and most of NumPy release the GIL); the results do not depend on it.
 
     Raises
     ------
     SessionFormatError
         No depth frames or intrinsics, or a frame the estimator rejects.
     """
+    if workers < 1:
+        raise ShapeError(f"workers must be >= 1, got {workers}")
     path = Path(session)
     total, t_first, t_last = depth_frame_count(path)
     chosen = select_frames(total, frames=frames, every=every)
@@ -289,22 +295,20 @@ def estimate_depth_track(
         estimator = DepthPoseEstimator.load(None)
     span_s = (t_last - t_first) / 1e9
     out: dict[str, list[Any]] = {k: [] for k in ("t", "found", "joints", "alpha", "amb", "fing")}
-    batch: list[DepthFrame] = []
 
-    def flush() -> None:
-        if not batch:
-            return
-        intr = batch[0].intrinsics
+    def estimate(frames: list[DepthFrame]) -> list[Any]:
+        intr = frames[0].intrinsics
         try:
             if hasattr(estimator, "estimate_batch"):
-                poses = estimator.estimate_batch([f.depth_mm for f in batch], intr)
-            else:
-                poses = [estimator.estimate(f.depth_mm, intr) for f in batch]
+                return list(estimator.estimate_batch([f.depth_mm for f in frames], intr))
+            return [estimator.estimate(f.depth_mm, intr) for f in frames]
         except HandctlError as exc:
             raise SessionFormatError(
-                f"{path.name}, depth frame at {batch[0].log_time_ns} ns: {exc}"
+                f"{path.name}, depth frame at {frames[0].log_time_ns} ns: {exc}"
             ) from None
-        for f, pose in zip(batch, poses, strict=True):
+
+    def collect(frames: list[DepthFrame], poses: list[Any]) -> None:
+        for f, pose in zip(frames, poses, strict=True):
             out["t"].append(f.log_time_ns)
             out["found"].append(bool(pose.found))
             out["joints"].append(np.asarray(pose.joints_Sc, dtype=np.float64))
@@ -312,14 +316,23 @@ def estimate_depth_track(
             out["amb"].append(bool(pose.ambiguity.hand_ambiguous) or not pose.found)
             out["fing"].append(np.asarray(pose.ambiguity.finger_ambiguous, dtype=bool))
         if progress is not None:
-            progress((batch[-1].log_time_ns - t_first) / 1e9, span_s)
-        batch.clear()
+            progress((frames[-1].log_time_ns - t_first) / 1e9, span_s)
 
-    for f in iter_depth_frames(path, chosen):
-        if batch and (len(batch) >= batch_size or f.intrinsics != batch[0].intrinsics):
-            flush()
-        batch.append(f)
-    flush()
+    def batches() -> Iterator[list[DepthFrame]]:
+        batch: list[DepthFrame] = []
+        for f in iter_depth_frames(path, chosen):
+            if batch and (len(batch) >= batch_size or f.intrinsics != batch[0].intrinsics):
+                yield batch
+                batch = []
+            batch.append(f)
+        if batch:
+            yield batch
+
+    if workers == 1:
+        for frames_ in batches():
+            collect(frames_, estimate(frames_))
+    else:
+        _estimate_in_threads(batches(), estimate, collect, workers)
     if progress is not None:
         progress(span_s, span_s)
     found = np.asarray(out["found"], dtype=bool)
@@ -331,3 +344,37 @@ def estimate_depth_track(
         hand_ambiguous=np.asarray(out["amb"], dtype=bool),
         finger_ambiguous=np.stack(out["fing"]) | ~found[:, None],
     )
+
+
+def _estimate_in_threads(
+    batches: Iterator[list[DepthFrame]],
+    estimate: Callable[[list[DepthFrame]], list[Any]],
+    collect: Callable[[list[DepthFrame], list[Any]], None],
+    workers: int,
+) -> None:
+    """``collect(batch, estimate(batch))`` for every batch, in order, ``workers`` at a time."""
+    import collections
+    import sys
+    from concurrent.futures import Future, ThreadPoolExecutor
+
+    def one_torch_thread() -> None:
+        # Each worker is one core's worth: a torch pool per worker would oversubscribe the CPU.
+        torch = sys.modules.get("torch")
+        if torch is not None:
+            torch.set_num_threads(1)
+
+    pending: collections.deque[tuple[list[DepthFrame], Future[list[Any]]]] = collections.deque()
+    with ThreadPoolExecutor(workers, initializer=one_torch_thread) as pool:
+        try:
+            for frames in batches:
+                pending.append((frames, pool.submit(estimate, frames)))
+                # Bounded look-ahead: decoded frames wait in memory for a free worker.
+                while len(pending) > 2 * workers:
+                    done, future = pending.popleft()
+                    collect(done, future.result())
+            while pending:
+                done, future = pending.popleft()
+                collect(done, future.result())
+        finally:
+            for _, future in pending:
+                future.cancel()

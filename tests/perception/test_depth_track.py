@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from handctl.errors import SessionFormatError
+from handctl.errors import SessionFormatError, ShapeError
 from handctl.geometry.camera import CameraIntrinsics
 from handctl.perception.track import DepthTrack, estimate_depth_track, iter_depth_frames
 from handctl.session import topics
@@ -95,3 +96,33 @@ def test_session_without_depth_is_refused(tmp_path: Path) -> None:
         w.write(topics.DEPTH_INFO, _info(30.0), NS)
     with pytest.raises(SessionFormatError, match="no depth frames"):
         estimate_depth_track(path, FakeEstimator())
+
+
+class SlowFirstBatchEstimator(FakeEstimator):
+    """The first batch takes longest: a parallel run must still return frames in order."""
+
+    def estimate_batch(self, frames: list[np.ndarray], intrinsics: CameraIntrinsics) -> list:
+        if int(frames[0][0, 0]) == 500:
+            time.sleep(0.05)
+        return super().estimate_batch(frames, intrinsics)
+
+
+def test_parallel_workers_give_the_same_track_in_order(tmp_path: Path) -> None:
+    path = _write(tmp_path / "c.mcap", n=40)
+    one = estimate_depth_track(path, FakeEstimator(), batch_size=3)
+    many = estimate_depth_track(path, SlowFirstBatchEstimator(), batch_size=3, workers=3)
+    np.testing.assert_array_equal(one.log_time_ns, many.log_time_ns)
+    np.testing.assert_array_equal(one.found, many.found)
+    np.testing.assert_array_equal(one.joints_Sc, many.joints_Sc)
+    with pytest.raises(ShapeError, match="workers"):
+        estimate_depth_track(path, FakeEstimator(), workers=0)
+
+
+def test_a_failing_batch_in_a_worker_is_a_session_error(tmp_path: Path) -> None:
+    class Broken(FakeEstimator):
+        def estimate_batch(self, frames: list[np.ndarray], intrinsics: CameraIntrinsics) -> list:
+            raise ShapeError("depth frame is not 2-D")
+
+    path = _write(tmp_path / "d.mcap")
+    with pytest.raises(SessionFormatError, match="not 2-D"):
+        estimate_depth_track(path, Broken(), workers=2)
