@@ -238,28 +238,8 @@ def accuracy(session: Path, subject: str, seed: int, plot: Path | None) -> dict[
 
 def _variants(glove: np.ndarray, shape: HandShape, track: Any, truth: np.ndarray) -> dict:
     """Merged accuracy with the choices of LocalFusionParams other than the defaults."""
-    out: dict[str, Any] = {}
-    for finger in ("glove", "alpha"):
-        for how in ("min", "mean", "product"):
-            prm = LocalFusionParams(angle_alpha=how, ambiguous_finger=finger)  # type: ignore[arg-type]
-            fused = fuse_local_batch(
-                glove,
-                shape,
-                joints_Sc=track.joints_Sc,
-                alpha=track.alpha,
-                finger_ambiguous=track.finger_ambiguous,
-                hand_ambiguous=track.hand_ambiguous,
-                found=track.found,
-                params=prm,
-            )
-            acc = angle_accuracy(fused.angles, truth)
-            out[f"ambiguous_finger={finger},angle_alpha={how}"] = {
-                "joint_mae_rad": acc["joint_mae_rad"],
-                "mean_angle_dev_mean_rad": acc["mean_angle_dev_rad"]["mean"],  # type: ignore[index]
-            }
-        # The shipped error model was fitted on side-tuned gloves, not on this stand-in's error
-        # structure: a check that it does no harm here, not a measure of its gain.
-        prm = LocalFusionParams(ambiguous_finger=finger, error_model=load_error_model())  # type: ignore[arg-type]
+
+    def score(prm: LocalFusionParams) -> dict[str, Any]:
         fused = fuse_local_batch(
             glove,
             shape,
@@ -271,10 +251,20 @@ def _variants(glove: np.ndarray, shape: HandShape, track: Any, truth: np.ndarray
             params=prm,
         )
         acc = angle_accuracy(fused.angles, truth)
-        out[f"ambiguous_finger={finger},error_model=shipped"] = {
+        return {
             "joint_mae_rad": acc["joint_mae_rad"],
             "mean_angle_dev_mean_rad": acc["mean_angle_dev_rad"]["mean"],  # type: ignore[index]
         }
+
+    out: dict[str, Any] = {}
+    for finger in ("glove", "alpha"):
+        for how in ("min", "mean", "product"):
+            prm = LocalFusionParams(angle_alpha=how, ambiguous_finger=finger)  # type: ignore[arg-type]
+            out[f"ambiguous_finger={finger},angle_alpha={how}"] = score(prm)
+        # The shipped error model was fitted on side-tuned gloves, not on this stand-in's error
+        # structure: a check that it does no harm here, not a measure of its gain.
+        prm = LocalFusionParams(ambiguous_finger=finger, error_model=load_error_model())  # type: ignore[arg-type]
+        out[f"ambiguous_finger={finger},error_model=shipped"] = score(prm)
     return out
 
 
