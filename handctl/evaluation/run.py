@@ -352,7 +352,16 @@ def _fusion(
     batched = config.depth_batch > 1
     with contextlib.ExitStack() as stack:
         estimator = job.estimator
-        if on_cpu and batched and job.estimator_from_config and (os.cpu_count() or 1) > 1:
+        from handctl.perception.estimator import DepthPoseEstimator
+
+        worker = (
+            on_cpu
+            and batched
+            and job.estimator_from_config
+            and isinstance(job.estimator, DepthPoseEstimator)
+            and (os.cpu_count() or 1) > 1
+        )
+        if worker:
             # The network and the filters each get a core (module docstring of the worker).
             from handctl.perception.worker import DepthEstimatorProcess
 
