@@ -109,7 +109,10 @@ class McapFileWriter:
 
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
-        self._chunk_indexes: list[ChunkIndex] = []
+        # Chunk indexes are kept serialised: a long take has one chunk per depth frame or so,
+        # and as Python objects their indexes grew the recorder by ~3 MB a minute.
+        self._chunk_index_records = bytearray()
+        self._chunk_count = 0
         self._metadata_indexes: list[MetadataIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
         self._message_counts: dict[int, int] = defaultdict(int)
@@ -303,7 +306,8 @@ class McapFileWriter:
                 )
                 indexes += pairs
             self._write(indexes)
-            self._chunk_indexes.append(
+            self._chunk_count += 1
+            self._chunk_index_records += _serialise(
                 ChunkIndex(
                     message_start_time=self._chunk_start,
                     message_end_time=self._chunk_end,
@@ -355,7 +359,7 @@ class McapFileWriter:
                     attachment_count=len(self._attachment_indexes),
                     channel_count=len(self._channels),
                     channel_message_counts=dict(self._message_counts),
-                    chunk_count=len(self._chunk_indexes),
+                    chunk_count=self._chunk_count,
                     message_count=self._message_count,
                     message_end_time=self._end_time,
                     message_start_time=self._start_time or 0,
@@ -364,7 +368,15 @@ class McapFileWriter:
                 )
             ],
         )
-        group(Opcode.CHUNK_INDEX, list(self._chunk_indexes))
+        if self._chunk_count:
+            offsets.append(
+                SummaryOffset(
+                    group_opcode=Opcode.CHUNK_INDEX,
+                    group_start=summary_start + len(summary),
+                    group_length=len(self._chunk_index_records),
+                )
+            )
+            summary.extend(self._chunk_index_records)
         group(Opcode.ATTACHMENT_INDEX, list(self._attachment_indexes))
         group(Opcode.METADATA_INDEX, list(self._metadata_indexes))
         summary_offset_start = summary_start + len(summary)
