@@ -18,13 +18,10 @@ Run: ``python benchmarks/bench_fusion.py [--session FILE] [--subject NAME] [--de
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
-import os
 import tempfile
 import time
 from pathlib import Path
-from typing import Any
 
 
 def main() -> None:
@@ -33,12 +30,6 @@ def main() -> None:
     parser.add_argument("--subject", help="subject profile to use (default: the rig's defaults)")
     parser.add_argument("--device", default="cpu", help="torch device of both networks")
     parser.add_argument("--batch", type=int, default=16, help="depth frames per network call")
-    parser.add_argument(
-        "--in-process",
-        action="store_true",
-        help="run the depth network in this process (default, as `handctl eval` does on a "
-        "multi-core CPU: in a worker process, loaded before the timing starts)",
-    )
     parser.add_argument(
         "--threads",
         type=int,
@@ -62,8 +53,7 @@ def main() -> None:
     from handctl.fusion.setup import build_setup
     from handctl.perception.estimator import DepthPoseEstimator
 
-    with contextlib.ExitStack() as stack:
-        tmp = stack.enter_context(tempfile.TemporaryDirectory())
+    with tempfile.TemporaryDirectory() as tmp:
         session = args.session
         if session is None:
             from handctl.cli.main import main as cli
@@ -92,17 +82,7 @@ def main() -> None:
             if args.subject is None
             else CalibrationProfile.for_subject(args.subject, missing_ok=True)
         )
-        estimator: Any = DepthPoseEstimator.load(None, device=args.device)
-        worker = (
-            not args.in_process
-            and args.batch > 1
-            and not args.device.startswith("cuda")
-            and (os.cpu_count() or 1) > 1
-        )
-        if worker:
-            from handctl.perception.worker import DepthEstimatorProcess
-
-            estimator = stack.enter_context(DepthEstimatorProcess(None, device=args.device))
+        estimator = DepthPoseEstimator.load(None, device=args.device)
         setup, sources = build_setup(
             session,
             profile,
@@ -131,7 +111,6 @@ def main() -> None:
                 "samples": replay.counts,
                 "estimates": len(replay.estimates),
                 "depth_batch": args.batch,
-                "depth_in_worker_process": worker,
                 "device": args.device,
                 "torch_threads": torch.get_num_threads(),
                 "calibration_source": sources.as_dict(),

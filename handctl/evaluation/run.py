@@ -20,9 +20,7 @@ drive the whole command with a stand-in estimator.
 
 from __future__ import annotations
 
-import contextlib
 import json
-import os
 import re
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -192,9 +190,6 @@ class PreparedEval:
     estimator: PoseEstimator
     profile: CalibrationProfile | None = None
     sections: tuple[str, ...] = ("perception",)
-    #: The estimator is ``config.model`` loaded here (not one the caller passed), so the
-    #: fusion replay may load the same weights in a worker process.
-    estimator_from_config: bool = False
 
     def run(self, progress: Callable[[float, float], None] | None = None) -> EvalResult:
         """Replay, score and write the report (see :func:`run_eval`)."""
@@ -221,7 +216,6 @@ def prepare_eval(config: EvalConfig, *, estimator: PoseEstimator | None = None) 
     session = Path(config.session)
     check_depth_session(session)
     out = prepare_out_dir(config.out)
-    from_config = estimator is None
     if estimator is None:
         if config.device.startswith("cuda"):
             import torch
@@ -234,9 +228,7 @@ def prepare_eval(config: EvalConfig, *, estimator: PoseEstimator | None = None) 
         from handctl.calibration.profile import CalibrationProfile
 
         profile = CalibrationProfile.for_subject(config.subject, missing_ok=True)
-    return PreparedEval(
-        config, session, out, estimator, profile, _resolve_sections(config), from_config
-    )
+    return PreparedEval(config, session, out, estimator, profile, _resolve_sections(config))
 
 
 def _resolve_sections(config: EvalConfig) -> tuple[str, ...]:
@@ -348,35 +340,18 @@ def _fusion(
     from handctl.fusion.setup import build_setup
 
     config = job.config
+    setup, sources = build_setup(
+        job.session,
+        job.profile,
+        depth_estimator=job.estimator,
+        glove_model_path=config.glove_model,
+        device="cuda" if config.device.startswith("cuda") else "cpu",
+        params=FusionParams(depth_batch=config.depth_batch),
+    )
+    fused = job.out / FUSED_FILE if config.write_fused else None
     on_cpu = not config.device.startswith("cuda")
-    batched = config.depth_batch > 1
-    with contextlib.ExitStack() as stack:
-        estimator = job.estimator
-        from handctl.perception.estimator import DepthPoseEstimator
-
-        worker = (
-            on_cpu
-            and batched
-            and job.estimator_from_config
-            and isinstance(job.estimator, DepthPoseEstimator)
-            and (os.cpu_count() or 1) > 1
-        )
-        if worker:
-            # The network and the filters each get a core (module docstring of the worker).
-            from handctl.perception.worker import DepthEstimatorProcess
-
-            estimator = stack.enter_context(DepthEstimatorProcess(config.model))
-        setup, sources = build_setup(
-            job.session,
-            job.profile,
-            depth_estimator=estimator,
-            glove_model_path=config.glove_model,
-            device="cuda" if config.device.startswith("cuda") else "cpu",
-            params=FusionParams(depth_batch=config.depth_batch),
-        )
-        fused = job.out / FUSED_FILE if config.write_fused else None
-        with _leave_a_core(on_cpu and batched):
-            replay = replay_fusion(job.session, setup, fused_path=fused, progress=progress)
+    with _leave_a_core(on_cpu and config.depth_batch > 1):
+        replay = replay_fusion(job.session, setup, fused_path=fused, progress=progress)
     result = fusion_sections(
         job.session, replay, setup, sources.as_dict(), job.out / "plots", job.out
     )
