@@ -98,6 +98,8 @@ def main() -> None:
             ],
         },
         "dropped": {name: d["dropped"] for name, d in report.devices.items()},
+        "queue_peak": report.queue_peak,
+        "queue_size": rig.recorder.queue_size,
         "faults": {name: len(d["faults"]) for name, d in report.devices.items()},
         "messages_vs_nominal": counts,
         "reference": "nominal rates × take length (a live rig drops nothing)",
