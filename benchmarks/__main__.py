@@ -8,9 +8,10 @@ library's writer, the nominal rates of the rig) and their ratio, to ``BENCHMARKS
 ``benchmarks.json``. A benchmark that fails is reported with the last line it printed, and the
 others still run.
 
-Run: ``python -m benchmarks [--only NAME,...] [--out DIR] [--long] [--list]``. ``--long`` runs the
-long-take benchmark for 30 minutes instead of 3. Timings depend on the machine and on what else
-runs: run it on an idle one.
+Run: ``python -m benchmarks [--only NAME,...] [--out DIR] [--long] [--list]``. ``--only`` re-runs
+those benchmarks and keeps the others' figures from the report already in ``--out``; ``--long``
+runs the long-take benchmark for 30 minutes instead of 3. Timings depend on the machine and on
+what else runs: run it on an idle one.
 """
 
 from __future__ import annotations
@@ -196,7 +197,7 @@ def _ekf(out: list[dict[str, Any]]) -> list[Row]:
 
 
 def _local_fusion(out: list[dict[str, Any]]) -> list[Row]:
-    d = out[-1]
+    d = out[-1]["speed"]
     return [
         Row(
             "local fusion, batched",
@@ -408,6 +409,13 @@ def main() -> None:
         raise SystemExit(f"unknown benchmark(s) {unknown}; see --list")
     started = dt.datetime.now(dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC")
     results: dict[str, dict[str, Any]] = {}
+    previous = args.out / "benchmarks.json"
+    if args.only and previous.is_file():
+        # Re-running some benchmarks keeps the others' figures in the report.
+        try:
+            results = dict(json.loads(previous.read_text()).get("results", {}))
+        except (json.JSONDecodeError, AttributeError):
+            results = {}
     timeout = max(args.timeout, 2400.0) if args.long else args.timeout
     for bench in BENCHES:
         if bench.name not in chosen:
