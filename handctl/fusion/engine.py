@@ -562,14 +562,12 @@ class FusionEngine:
         if len(self._inflight) > _MAX_INFLIGHT:
             self._resolve(wait=False, keep=_MAX_INFLIGHT)
 
-    def _resolve(self, *, wait: bool, keep: int | None = None) -> None:
-        """Hand the results of finished batches on, in submission order. With ``wait``, wait
-        for every batch; with ``keep``, wait until at most ``keep`` are still running; else take
-        only those already finished (the drain must not stall the reading of the next ones)."""
+    def _resolve(self, *, wait: bool, keep: int = 0) -> None:
+        """Hand the results of finished batches on, in submission order; with ``wait`` (or
+        beyond ``keep`` batches still running) wait for them."""
         while self._inflight:
             future, take = self._inflight[0]
-            must = wait or (keep is not None and len(self._inflight) > keep)
-            if not (must or future.done()):
+            if not (wait or len(self._inflight) > keep or future.done()):
                 return
             self._inflight.popleft()
             take(future.result())
