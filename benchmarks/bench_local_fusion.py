@@ -184,15 +184,7 @@ def accuracy(session: Path, subject: str, seed: int, plot: Path | None) -> dict[
     truth = _truth_at(session, track.log_time_ns)
     glove = glove_stand_in(truth, np.random.default_rng(seed))
     t0 = time.perf_counter()
-    out = fuse_local_batch(
-        glove,
-        shape,
-        joints_Sc=track.joints_Sc,
-        alpha=track.alpha,
-        finger_ambiguous=track.finger_ambiguous,
-        hand_ambiguous=track.hand_ambiguous,
-        found=track.found,
-    )
+    out = _fuse_track(glove, shape, track)
     fuse_s = time.perf_counter() - t0
     depth = np.full_like(truth, np.nan)
     depth[track.found] = inverse_kinematics(track.joints_Sc[track.found], shape)
@@ -236,20 +228,27 @@ def accuracy(session: Path, subject: str, seed: int, plot: Path | None) -> dict[
     return _round(result)
 
 
+def _fuse_track(
+    glove: np.ndarray, shape: HandShape, track: Any, params: LocalFusionParams | None = None
+) -> Any:
+    """``fuse_local_batch`` of a glove pose series with a depth track's frames."""
+    return fuse_local_batch(
+        glove,
+        shape,
+        joints_Sc=track.joints_Sc,
+        alpha=track.alpha,
+        finger_ambiguous=track.finger_ambiguous,
+        hand_ambiguous=track.hand_ambiguous,
+        found=track.found,
+        params=params,
+    )
+
+
 def _variants(glove: np.ndarray, shape: HandShape, track: Any, truth: np.ndarray) -> dict:
     """Merged accuracy with the choices of LocalFusionParams other than the defaults."""
 
     def score(prm: LocalFusionParams) -> dict[str, Any]:
-        fused = fuse_local_batch(
-            glove,
-            shape,
-            joints_Sc=track.joints_Sc,
-            alpha=track.alpha,
-            finger_ambiguous=track.finger_ambiguous,
-            hand_ambiguous=track.hand_ambiguous,
-            found=track.found,
-            params=prm,
-        )
+        fused = _fuse_track(glove, shape, track, prm)
         acc = angle_accuracy(fused.angles, truth)
         return {
             "joint_mae_rad": acc["joint_mae_rad"],
