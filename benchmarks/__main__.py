@@ -212,7 +212,18 @@ def _local_fusion(out: list[dict[str, Any]]) -> list[Row]:
 
 def _fusion(out: list[dict[str, Any]]) -> list[Row]:
     d = out[-1]
-    return [Row("fusion replay incl. depth network", d["realtime_factor"], "×", "real time", 1.0)]
+    rows = [Row("fusion replay incl. depth network", d["realtime_factor"], "×", "real time", 1.0)]
+    if "one_process_realtime_factor" in d:
+        rows.append(
+            Row(
+                "fusion replay, depth poses ahead in a worker",
+                d["realtime_factor"],
+                "×",
+                "the same replay in one process",
+                d["one_process_realtime_factor"],
+            )
+        )
+    return rows
 
 
 def _bno055(out: list[dict[str, Any]]) -> list[Row]:
@@ -290,7 +301,7 @@ BENCHES: tuple[Bench, ...] = (
     Bench("glove", 5, "bench_glove.py", (), _glove),
     Bench("ekf", 6, "bench_ekf.py", (), _ekf),
     Bench("local_fusion", 6, "bench_local_fusion.py", (), _local_fusion),
-    Bench("fusion", 6, "bench_fusion.py", (), _fusion),
+    Bench("fusion", 6, "bench_fusion.py", ("--compare",), _fusion),
     Bench("bno055", 7, "bench_bno055.py", (), _bno055),
     Bench("glove_protocol", 7, "bench_glove_protocol.py", (), _glove_protocol),
     Bench("live", 7, "bench_live.py", (), _live),

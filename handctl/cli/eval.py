@@ -42,6 +42,12 @@ def eval_session(
     fused: bool = typer.Option(
         True, "--fused/--no-fused", help="Write fused.mcap (input streams plus /fusion/*)."
     ),
+    depth_ahead: bool = typer.Option(
+        True,
+        "--depth-ahead/--no-depth-ahead",
+        help="Fusion on a multi-core CPU: depth poses computed ahead in a worker process "
+        "(same results, faster).",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Replay a session through perception and the fusion engine and report metrics."""
@@ -59,6 +65,7 @@ def eval_session(
         sections=sections,
         glove_model=None if glove_model is None else str(glove_model),
         write_fused=fused,
+        depth_ahead=depth_ahead,
     )
     job = prepare_eval(config)  # bad input fails here, before the progress bar
     with progress_bar(" + ".join(job.sections), enabled=not quiet) as update:

@@ -51,6 +51,7 @@ import numpy as np
 from handctl.body.hand import ANGLE_NAMES, WRIST_NODES
 from handctl.errors import HandctlError, SessionFormatError
 from handctl.fusion.engine import FusedEstimate, FusionEngine, FusionSetup, sort_estimates
+from handctl.perception.ahead import DepthPosesAhead
 from handctl.session.reader import SessionReader
 from handctl.session.topics import (
     DEPTH_IMAGE,
@@ -138,7 +139,11 @@ class FusionReplay:
     wall_s : float
         Reading plus engine, s (``fused.mcap`` writing excluded).
     depth_s, glove_s : float
-        Of which in the depth network and the glove model, s.
+        Of which in the depth network and the glove model, s (with the depth poses computed
+        ahead, :class:`~handctl.perception.ahead.DepthPosesAhead`, ``depth_s`` is the time the
+        engine waited for them).
+    depth_worker_s : float or None
+        The worker process's own time in the depth network, s (None: no worker).
     write_s : float
         Writing ``fused.mcap``, s (0 without it).
     counts : dict
@@ -155,6 +160,7 @@ class FusionReplay:
     counts: dict[str, int]
     fused_path: Path | None = None
     frame_id: str = field(default="camera_depth_optical_frame")
+    depth_worker_s: float | None = None
 
 
 def replay_fusion(
@@ -188,6 +194,9 @@ def replay_fusion(
 
     path = Path(session)
     check_fusion_session(path)
+    ahead = setup.depth_estimator if isinstance(setup.depth_estimator, DepthPosesAhead) else None
+    if ahead is not None:
+        ahead.wait_ready()  # its model load is not the replay's work; its estimating is
     depth = _Timed(setup.depth_estimator, "estimate_batch", "estimate")
     glove = _Timed(setup.glove_model, "predict")
     engine = FusionEngine(replace(setup, depth_estimator=depth, glove_model=glove))
@@ -253,6 +262,7 @@ def replay_fusion(
         counts=engine.counts,
         fused_path=None if fused_path is None else Path(fused_path),
         frame_id=frame_id,
+        depth_worker_s=None if ahead is None else ahead.compute_s,
     )
 
 
@@ -594,6 +604,7 @@ def fusion_sections(
         "wall_s": replay.wall_s,
         "realtime_factor": replay.duration_s / replay.wall_s if replay.wall_s > 0 else None,
         "depth_network_s": replay.depth_s,
+        "depth_worker_s": replay.depth_worker_s,
         "glove_model_s": replay.glove_s,
         "write_fused_s": replay.write_s,
         "samples": replay.counts,

@@ -20,7 +20,9 @@ drive the whole command with a stand-in estimator.
 
 from __future__ import annotations
 
+import contextlib
 import json
+import os
 import re
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
@@ -80,6 +82,11 @@ class EvalConfig:
         None, "glove model (.pt) for fusion; default: the subject's personal model, else the base"
     )
     depth_batch: int = doc_field(16, "depth frames per network call in the fusion replay")
+    depth_ahead: bool = doc_field(
+        True,
+        "fusion replay on a CPU with 2+ cores: the depth poses are computed ahead in a worker "
+        "process (same results)",
+    )
     write_fused: bool = doc_field(True, "write fused.mcap (input streams plus /fusion/*)")
 
     def __post_init__(self) -> None:
@@ -340,23 +347,46 @@ def _fusion(
     from handctl.fusion.setup import build_setup
 
     config = job.config
-    setup, sources = build_setup(
-        job.session,
-        job.profile,
-        depth_estimator=job.estimator,
-        glove_model_path=config.glove_model,
-        device="cuda" if config.device.startswith("cuda") else "cpu",
-        params=FusionParams(depth_batch=config.depth_batch),
-    )
-    fused = job.out / FUSED_FILE if config.write_fused else None
     on_cpu = not config.device.startswith("cuda")
-    with _leave_a_core(on_cpu and config.depth_batch > 1):
-        replay = replay_fusion(job.session, setup, fused_path=fused, progress=progress)
+    with contextlib.ExitStack() as stack:
+        estimator = job.estimator
+        if _ahead_applies(config, estimator):
+            from handctl.perception.ahead import DepthPosesAhead
+
+            # Started before the glove model and the profile load, so its start overlaps them.
+            estimator = stack.enter_context(
+                DepthPosesAhead(job.session, job.estimator, batch=config.depth_batch)
+            )
+        setup, sources = build_setup(
+            job.session,
+            job.profile,
+            depth_estimator=estimator,
+            glove_model_path=config.glove_model,
+            device="cuda" if config.device.startswith("cuda") else "cpu",
+            params=FusionParams(depth_batch=config.depth_batch),
+        )
+        fused = job.out / FUSED_FILE if config.write_fused else None
+        with _leave_a_core(on_cpu and config.depth_batch > 1):
+            replay = replay_fusion(job.session, setup, fused_path=fused, progress=progress)
     result = fusion_sections(
         job.session, replay, setup, sources.as_dict(), job.out / "plots", job.out
     )
     result["timing"]["device"] = config.device
     return result
+
+
+def _ahead_applies(config: EvalConfig, estimator: Any) -> bool:
+    """Whether the fusion replay computes the depth poses ahead in a worker process: the
+    shipped kind of estimator, batches, a CPU and a second core for the worker."""
+    from handctl.perception.estimator import DepthPoseEstimator
+
+    return (
+        config.depth_ahead
+        and config.depth_batch > 1
+        and not config.device.startswith("cuda")
+        and (os.cpu_count() or 1) > 1
+        and isinstance(estimator, DepthPoseEstimator)
+    )
 
 
 @contextmanager
