@@ -95,10 +95,10 @@ def bench_speed(threads: int) -> dict[str, Any]:
     }
 
 
-def _track(take: Path, cache: Path) -> Any:
+def _track(take: Path, cache: Path, name: str | None = None) -> Any:
     from handctl.perception.track import DepthTrack, estimate_depth_track
 
-    path = cache / f"{take.stem}.track.npz"
+    path = cache / f"{name or take.stem}.track.npz"
     if path.is_file():
         d = np.load(path)
         return DepthTrack(*(d[k] for k in ("t", "found", "joints", "alpha", "amb", "fing"))), 0.0
@@ -133,7 +133,9 @@ def _truth_at(take: Path, t_ns: np.ndarray) -> np.ndarray:
     return a[idx]
 
 
-def bench_accuracy(takes: list[Path], cache: Path, shape_mode: str) -> dict[str, Any]:
+def bench_accuracy(
+    takes: list[Path], cache: Path, shape_mode: str, *, raw: bool = False
+) -> dict[str, Any]:
     """Generic, fine and side ``mae_rad`` against truth on held-out takes."""
     from handctl.body import default_hand_shape
     from handctl.glove_model.collect import depth_data, reference_data
@@ -151,7 +153,7 @@ def bench_accuracy(takes: list[Path], cache: Path, shape_mode: str) -> dict[str,
         else:
             shape = default_hand_shape()
         t0 = time.perf_counter()
-        labelled = depth_data(take, shape, track=track)
+        labelled = depth_data(take, shape, track=track, **({"label_prior": None} if raw else {}))
         label_s = time.perf_counter() - t0
         truth_l = _truth_at(take, labelled.log_time_ns)
         w = labelled.weights
@@ -187,7 +189,49 @@ def bench_accuracy(takes: list[Path], cache: Path, shape_mode: str) -> dict[str,
     }
     mean["side_over_generic"] = mean["side_mae_rad"] / mean["generic_mae_rad"]
     mean["fine_over_generic"] = mean["fine_mae_rad"] / mean["generic_mae_rad"]
-    return {"benchmark": "glove_accuracy", "hand_shape": shape_mode, "takes": rows, "mean": mean}
+    return {
+        "benchmark": "glove_accuracy",
+        "hand_shape": shape_mode,
+        "label_prior": "none" if raw else "shipped",
+        "takes": rows,
+        "mean": mean,
+    }
+
+
+def fit_prior(demo_dirs: list[Path], out: Path) -> dict[str, Any]:
+    """Fit the label prior (:mod:`handctl.glove_model.label_prior`) on training subjects' demo
+    runs (``handctl demo --subject train-NNNN --out DIR``): the depth labels of each test take
+    (raw, no prior) against its truth, and the truth over all its glove frames."""
+    from handctl.glove_model.collect import depth_data, reference_data, subject_hand_shape
+    from handctl.glove_model.label_prior import fit_label_prior
+
+    truths, errors, used = [], [], []
+    for d in demo_dirs:
+        meta = json.loads((d / "demo.json").read_text())
+        subject = str(meta["subject"])
+        if not subject.startswith("train-"):
+            raise SystemExit(f"{d}: {subject} is not a training subject (train-NNNN); refusing")
+        take = d / "sessions" / "test.mcap"
+        track, _ = _track(take, d, name="test")
+        shape, _ = subject_hand_shape(subject, d / "subjects")
+        labelled = depth_data(take, shape, track=track, label_prior=None)
+        truth = _truth_at(take, labelled.log_time_ns)
+        errors.append(np.where(labelled.weights > 0, labelled.angles - truth, np.nan))
+        truths.append(reference_data(take).angles)
+        used.append({"subject": subject, "take": take.name, "labelled": len(labelled)})
+        print(f"{subject}: {len(labelled)} labelled frames", file=sys.stderr, flush=True)
+    prior = fit_label_prior(
+        truths,
+        errors,
+        {
+            "name": out.name,
+            "fitted_on": used,
+            "how": "python benchmarks/bench_glove.py --fit-prior DEMO_DIR... (training subjects' "
+            "demo runs: raw depth labels of the test take against its truth)",
+        },
+    )
+    prior.save(out)
+    return {"benchmark": "glove_label_prior_fit", "out": str(out), "subjects": len(used)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -196,9 +240,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache", type=Path, default=Path("/tmp/handctl-bench-glove"))
     parser.add_argument("--shape", choices=("default", "calibrated"), default="default")
     parser.add_argument("--threads", type=int, default=0, help="torch threads (0: default)")
+    parser.add_argument(
+        "--fit-prior", nargs="+", type=Path, metavar="DEMO_DIR", help="fit the label prior"
+    )
+    parser.add_argument(
+        "--prior-out", type=Path, default=None, help="where --fit-prior writes (default: shipped)"
+    )
+    parser.add_argument(
+        "--raw-labels", action="store_true", help="--accuracy without the label prior"
+    )
     args = parser.parse_args(argv)
-    if args.accuracy:
-        result = bench_accuracy(args.accuracy, args.cache, args.shape)
+    if args.fit_prior:
+        from handctl.glove_model.label_prior import DEFAULT_LABEL_PRIOR
+
+        result = fit_prior(args.fit_prior, args.prior_out or DEFAULT_LABEL_PRIOR)
+    elif args.accuracy:
+        result = bench_accuracy(args.accuracy, args.cache, args.shape, raw=args.raw_labels)
     else:
         result = bench_speed(args.threads)
     print(json.dumps(result, indent=2))

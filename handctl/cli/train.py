@@ -89,6 +89,11 @@ def glove_data(
     depth_every: int | None = typer.Option(
         None, "--depth-every", help="With --labels depth: label every k-th depth frame only."
     ),
+    raw_labels: bool = typer.Option(
+        False,
+        "--raw-labels",
+        help="Depth labels as inverse kinematics gives them, without the shipped label prior.",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Collect labelled glove data into an HDF5 file (readings, H_G angles, provenance)."""
@@ -118,7 +123,7 @@ def glove_data(
             raise typer.BadParameter("give sessions, or --reference-subjects N")
         if labels not in ("reference", "depth"):
             raise typer.BadParameter("--labels must be reference (base-model data only) or depth")
-        from handctl.glove_model.collect import sessions_data, subject_hand_shape
+        from handctl.glove_model.collect import SHIPPED, sessions_data, subject_hand_shape
 
         shape, source = subject_hand_shape(subject) if labels == "depth" else (None, "")
         if labels == "depth":
@@ -132,6 +137,7 @@ def glove_data(
                 every=depth_every,
                 progress=update,
                 log=lambda msg: console.print(msg),
+                label_prior=None if raw_labels else SHIPPED,
             )
     write_glove_data(out, data)
     console.print(
@@ -211,6 +217,11 @@ def glove(
     depth_every: int | None = typer.Option(
         None, "--depth-every", help="Label every k-th depth frame only (faster, fewer labels)."
     ),
+    raw_labels: bool = typer.Option(
+        False,
+        "--raw-labels",
+        help="Depth labels as inverse kinematics gives them, without the shipped label prior.",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Personalise the glove model to a user from their depth-labelled sessions."""
@@ -231,7 +242,7 @@ def glove(
     else:
         if not sessions:
             raise typer.BadParameter("give the user's sessions (or --data FILE)")
-        from handctl.glove_model.collect import sessions_data, subject_hand_shape
+        from handctl.glove_model.collect import SHIPPED, sessions_data, subject_hand_shape
 
         shape, source = subject_hand_shape(subject)
         console.print(f"hand shape: {source}")
@@ -243,6 +254,7 @@ def glove(
                 shape_source=source,
                 every=depth_every,
                 progress=update,
+                label_prior=None if raw_labels else SHIPPED,
             )
     with progress_bar(f"{method}-tuning (steps)", enabled=not quiet) as update:
         result = personalise(

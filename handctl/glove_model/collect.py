@@ -7,9 +7,11 @@ Two label sources:
   capture of many users the base model is trained on, and is **allowed only for base-model
   data**: personalisation never uses it.
 - ``depth``: the user's own confident depth poses converted to angles
-  (:func:`handctl.glove_model.labels.depth_angle_labels`), paired with the glove readings of
-  the same instant (:func:`handctl.glove_model.labels.pair_with_glove`). Only sensor topics are
-  read. This is what personalisation trains on.
+  (:func:`handctl.glove_model.labels.depth_angle_labels`), each frame's labels replaced by their
+  posterior mean under the shipped prior of how hands move and how depth labels err
+  (:mod:`handctl.glove_model.label_prior`; ``label_prior=None`` keeps the raw angles), paired
+  with the glove readings of the same instant (:func:`handctl.glove_model.labels.pair_with_glove`).
+  Only sensor topics are read. This is what personalisation trains on.
 
 The glove layout always comes from the session's ``glove`` metadata record.
 """
@@ -18,7 +20,7 @@ from __future__ import annotations
 
 from collections.abc import Callable, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
@@ -28,9 +30,14 @@ from handctl.glove_model.layout import GloveLayout, layout_of_session
 
 if TYPE_CHECKING:
     from handctl.body import HandShape
+    from handctl.glove_model.label_prior import LabelPrior
     from handctl.perception.track import DepthTrack
 
+#: ``label_prior`` default: the prior shipped in the package.
+SHIPPED: Literal["shipped"] = "shipped"
+
 __all__ = [
+    "SHIPPED",
     "depth_data",
     "reference_data",
     "session_entry",
@@ -151,6 +158,7 @@ def depth_data(
     progress: Callable[[float, float], None] | None = None,
     min_alpha: float | None = None,
     every: int | None = None,
+    label_prior: LabelPrior | Literal["shipped"] | None = SHIPPED,
 ) -> GloveData:
     """Glove readings labelled with the user's confident depth poses (personalisation data).
 
@@ -169,6 +177,9 @@ def depth_data(
         Confidence threshold of the labels (the labels module's default when None).
     every : int, optional
         Label only every ``every``-th depth frame (faster; all frames when None).
+    label_prior : LabelPrior or "shipped" or None
+        Each frame's labels become their posterior mean under this prior
+        (:meth:`~handctl.glove_model.label_prior.LabelPrior.posterior`); None: the raw angles.
 
     Returns
     -------
@@ -192,6 +203,18 @@ def depth_data(
         track = estimate_depth_track(path, estimator, every=every, progress=progress)
     kwargs = {} if min_alpha is None else {"min_alpha": min_alpha}
     angle_labels = lab.depth_angle_labels(track, shape, **kwargs)
+    prior_source = "none (raw inverse-kinematics angles)"
+    if label_prior is not None and len(angle_labels):
+        from dataclasses import replace
+
+        from handctl.glove_model.label_prior import DEFAULT_LABEL_PRIOR, load_label_prior
+
+        prior = load_label_prior() if label_prior == SHIPPED else label_prior
+        assert not isinstance(prior, str)
+        prior_source = str(prior.provenance.get("name", DEFAULT_LABEL_PRIOR.name))
+        angle_labels = replace(
+            angle_labels, angles=prior.posterior(angle_labels.angles, angle_labels.valid)
+        )
     t_glove, readings = _glove_in_layout(path, layout)
     # The glove's own clock rides along as one more channel: interpolated at a label's
     # instant it gives that instant, so each pair keeps its time (pair_with_glove drops rows).
@@ -218,6 +241,7 @@ def depth_data(
             "depth_frames": len(track),
             "labelled_frames": len(angle_labels),
             "min_alpha": min_alpha if min_alpha is not None else lab.DEFAULT_MIN_ALPHA,
+            "label_prior": prior_source,
         },
     )
 
@@ -233,12 +257,13 @@ def sessions_data(
     every: int | None = None,
     progress: Callable[[float, float], None] | None = None,
     log: Callable[[str], None] | None = None,
+    label_prior: LabelPrior | Literal["shipped"] | None = SHIPPED,
 ) -> GloveData:
     """One dataset from several sessions with labels ``reference`` or ``depth``.
 
     With ``depth`` labels, ``shape`` is the user's hand (the default hand when None), ``tracks``
-    the sessions' depth tracks if already computed, ``estimator`` and ``every`` as for
-    :func:`depth_data`.
+    the sessions' depth tracks if already computed, ``estimator``, ``every`` and
+    ``label_prior`` as for :func:`depth_data`.
 
     Raises
     ------
@@ -264,6 +289,7 @@ def sessions_data(
                 estimator=estimator,
                 every=every,
                 progress=progress,
+                label_prior=label_prior,
             )
         say(f"{Path(s).name}: {len(part)} labelled glove readings")
         parts.append(part)

@@ -140,6 +140,12 @@ def test_personalisation_labels_come_from_the_depth_pipeline(
         assert "truth" not in r.metadata()
     data = sessions_data([stripped], "depth", every=2)
     assert data.label_source == "depth" and len(data) >= 40
+    # The labels went through the shipped prior, which moved them (it is not a no-op).
+    assert data.provenance["label_prior"] == "label_prior.json"
+    raw = sessions_data([stripped], "depth", every=2, label_prior=None)
+    assert raw.provenance["label_prior"].startswith("none")
+    np.testing.assert_array_equal(raw.weights, data.weights)
+    assert np.abs(raw.angles - data.angles)[data.weights > 0].mean() > 0.01
     cfg = resolve_personal_config("tiny", None, [s for s in PERSONAL_SETS if s != "--set"])
     out_lib = tmp_path / "lib" / "side.pt"
     personalise(data, "side", out_lib, config=cfg, base_path=tiny_base_cli, subject=SUBJECT)
