@@ -176,9 +176,8 @@ class DepthPosesAhead:
         hint_Sc: np.ndarray | None = None,
     ) -> DepthPose:
         """One frame (see :meth:`estimate_batch`)."""
-        return self.estimate_batch([depth_mm], intrinsics, None if hint_Sc is None else [hint_Sc])[
-            0
-        ]
+        hints = None if hint_Sc is None else [hint_Sc]
+        return self.estimate_batch([depth_mm], intrinsics, hints)[0]
 
     def estimate_batch(
         self,
