@@ -353,7 +353,7 @@ def _fusion(
         if _ahead_applies(config, estimator):
             from handctl.perception.ahead import DepthPosesAhead
 
-            # Started before the glove model and the profile load, so its start overlaps them.
+            # Started before build_setup loads the glove model, so that its start overlaps it.
             estimator = stack.enter_context(
                 DepthPosesAhead(job.session, job.estimator, batch=config.depth_batch)
             )
