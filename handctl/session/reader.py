@@ -293,21 +293,33 @@ class SessionReader:
         data = os.pread(self._file.fileno(), chunk.message_index_length, start)
         times: dict[int, np.ndarray] = {}
         offsets: dict[int, np.ndarray] = {}
+        damaged = SessionFormatError(f"{self._path.name} has a damaged message index")
+        if len(data) != chunk.message_index_length:
+            raise damaged
         pos = 0
-        while pos + _INDEX_RECORD.size <= len(data):
+        while pos < len(data):
+            if pos + _INDEX_RECORD.size > len(data):
+                raise damaged
             opcode, length, channel_id, pairs_length = _INDEX_RECORD.unpack_from(data, pos)
+            # Every field must agree with the others and with the chunk index: an index that
+            # lost entries (a flipped length) would otherwise drop samples without a word.
             if (
                 opcode != 0x07
+                or length != 2 + 4 + pairs_length
+                or pairs_length % 16
                 or pos + 9 + length > len(data)
-                or pos + _INDEX_RECORD.size + pairs_length > len(data)
+                or chunk.message_index_offsets.get(channel_id) != start + pos
+                or channel_id in times
             ):
-                raise SessionFormatError(f"{self._path.name} has a damaged message index")
+                raise damaged
             pairs = np.frombuffer(
                 data, dtype="<u8", count=pairs_length // 16 * 2, offset=pos + _INDEX_RECORD.size
             )
             times[channel_id] = pairs[0::2].astype(np.int64)
             offsets[channel_id] = pairs[1::2].astype(np.int64)
             pos += 9 + length
+        if times.keys() != chunk.message_index_offsets.keys():
+            raise damaged
         return _ChunkMessages(times, offsets)
 
     def metadata(self) -> dict[str, dict[str, str]]:

@@ -142,3 +142,44 @@ def test_unknown_types_are_skipped_by_default_and_named_when_asked_for(
     assert _read_all(path) == {}
     with SessionReader(path) as reader, pytest.raises(SessionFormatError, match="does not read"):
         list(reader.samples(["/imu/head"]))
+
+
+def test_every_flipped_byte_of_the_message_indexes_gives_the_data_or_an_error(
+    take: tuple[Path, dict], tmp_path: Path
+) -> None:
+    """Every byte of the Message Index records' headers (outside the checksummed chunks): one
+    such flip once made the indexed reader drop samples without a word (a shorter entry
+    count)."""
+    from mcap.reader import make_reader
+
+    blob, streams = take[0].read_bytes(), take[1]
+    with open(take[0], "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None
+    spans = [
+        (min(c.message_index_offsets.values()), c.message_index_length)
+        for c in summary.chunk_indexes[:2]  # every record kind is in the first chunks
+    ]
+    # Each record's header (opcode, length, channel, entries' length) and its first entry.
+    offsets = []
+    for start, length in spans:
+        pos = start
+        while pos < start + length:
+            offsets += range(pos, pos + 15 + 16)
+            pos += 9 + int.from_bytes(blob[pos + 1 : pos + 9], "little")
+    assert len(offsets) > 60
+    path = tmp_path / "flipped.mcap"
+    # Every such byte once, with a mask that changes a length by a whole entry (16) or a bit.
+    for n, offset in enumerate(offsets):
+        buf = bytearray(blob)
+        buf[offset] ^= 0x10 if n % 2 == 0 else 0x01
+        path.write_bytes(bytes(buf))
+        try:
+            got = _read_all(path)
+        except SessionFormatError as exc:
+            assert "\n" not in str(exc), str(exc)
+            continue
+        for topic, items in got.items():
+            assert len(items) == len(streams[topic]), f"byte {offset}: {topic} lost samples"
+            for (t, value), (t0, value0) in zip(items, streams[topic], strict=True):
+                assert t == t0 and _same(value, value0), f"byte {offset}: {topic} changed"
