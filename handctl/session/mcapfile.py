@@ -15,10 +15,11 @@ Index, Attachment Index and Metadata Index plus Summary Offsets; Footer (with su
 from __future__ import annotations
 
 import struct
+import tempfile
 import time
 import zlib
 from collections import defaultdict
-from typing import BinaryIO
+from typing import IO, BinaryIO
 
 import numpy as np
 from mcap.data_stream import RecordBuilder
@@ -109,9 +110,13 @@ class McapFileWriter:
 
         self._schemas: list[Schema] = []
         self._channels: list[Channel] = []
-        # Chunk indexes are kept serialised: a long take has one chunk per depth frame or so,
-        # and as Python objects their indexes grew the recorder by ~3 MB a minute.
-        self._chunk_index_records = bytearray()
+        # Chunk indexes are kept serialised, and beyond 1 MiB in a temporary file: a long take
+        # has one chunk per depth frame or so, ~0.3 MB of index a minute that the summary
+        # needs only at the end (as Python objects they grew the recorder by ~3 MB a minute).
+        self._chunk_index_records: IO[bytes] = tempfile.SpooledTemporaryFile(  # noqa: SIM115
+            max_size=1 << 20
+        )
+        self._chunk_index_length = 0
         self._chunk_count = 0
         self._metadata_indexes: list[MetadataIndex] = []
         self._attachment_indexes: list[AttachmentIndex] = []
@@ -307,7 +312,7 @@ class McapFileWriter:
                 indexes += pairs
             self._write(indexes)
             self._chunk_count += 1
-            self._chunk_index_records += _serialise(
+            record = _serialise(
                 ChunkIndex(
                     message_start_time=self._chunk_start,
                     message_end_time=self._chunk_end,
@@ -320,6 +325,8 @@ class McapFileWriter:
                     uncompressed_size=len(raw),
                 )
             )
+            self._chunk_index_records.write(record)
+            self._chunk_index_length += len(record)
             self._chunk = bytearray()
             self._chunk_index = {}
             self._pending_since = None
@@ -333,22 +340,22 @@ class McapFileWriter:
         self._write(_serialise(DataEnd(data_section_crc=0)))
 
         summary_start = self._offset
-        summary = bytearray()
         offsets: list[SummaryOffset] = []
+        crc = 0
+
+        def put(data: bytes | bytearray) -> None:
+            nonlocal crc
+            crc = zlib.crc32(data, crc)
+            self._write(data)
 
         def group(opcode: int, records: list[McapRecord]) -> None:
             if not records:
                 return
-            start = len(summary)
-            for record in records:
-                summary.extend(_serialise(record))
+            data = b"".join(_serialise(record) for record in records)
             offsets.append(
-                SummaryOffset(
-                    group_opcode=opcode,
-                    group_start=summary_start + start,
-                    group_length=len(summary) - start,
-                )
+                SummaryOffset(group_opcode=opcode, group_start=self._offset, group_length=len(data))
             )
+            put(data)
 
         group(Opcode.SCHEMA, list(self._schemas))
         group(Opcode.CHANNEL, list(self._channels))
@@ -368,32 +375,33 @@ class McapFileWriter:
                 )
             ],
         )
-        if self._chunk_count:
+        spool = self._chunk_index_records
+        if self._chunk_index_length:
             offsets.append(
                 SummaryOffset(
                     group_opcode=Opcode.CHUNK_INDEX,
-                    group_start=summary_start + len(summary),
-                    group_length=len(self._chunk_index_records),
+                    group_start=self._offset,
+                    group_length=self._chunk_index_length,
                 )
             )
-            summary.extend(self._chunk_index_records)
+            spool.seek(0)
+            while block := spool.read(1 << 20):
+                put(block)
+        spool.close()
         group(Opcode.ATTACHMENT_INDEX, list(self._attachment_indexes))
         group(Opcode.METADATA_INDEX, list(self._metadata_indexes))
-        summary_offset_start = summary_start + len(summary)
-        for offset in offsets:
-            summary.extend(_serialise(offset))
+        summary_offset_start = self._offset
+        put(b"".join(_serialise(offset) for offset in offsets))
 
         footer_prefix = struct.pack(
             "<BQQQ", Opcode.FOOTER, 8 + 8 + 4, summary_start, summary_offset_start
         )
-        crc = zlib.crc32(footer_prefix, zlib.crc32(summary))
-        self._write(summary)
         self._write(
             _serialise(
                 Footer(
                     summary_start=summary_start,
                     summary_offset_start=summary_offset_start,
-                    summary_crc=crc,
+                    summary_crc=zlib.crc32(footer_prefix, crc),
                 )
             )
         )
