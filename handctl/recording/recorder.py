@@ -182,8 +182,10 @@ class Recorder:
         simulated devices included (they are paced); with ``recorder.duration_s = 0`` it records
         until :meth:`stop`, Ctrl-C or SIGTERM.
         """
+        from handctl.recording.memory import pin_mmap_threshold
         from handctl.session.writer import SessionWriter
 
+        pin_mmap_threshold()
         devices_cfg = self.rig.enabled_devices()
         if not devices_cfg:
             raise ConfigError("the rig has no enabled devices")
