@@ -5,7 +5,10 @@ on free, but by default it raises the threshold to the size of every such block 
 first depth frame (614 KB) is freed, frames come from the heap instead, and the heap fragments
 under the recorder's threads: resident memory grew by about 1.3 MB a minute over a take with the
 camera. Pinning the threshold (which also turns the adjustment off) keeps it flat: 0.6 MB over a
-4.5-minute take against 6.6 MB (``benchmarks/bench_long_take.py``).
+4.5-minute take against 6.6 MB (``benchmarks/bench_long_take.py``). The price is a fresh mapping,
+and its page faults, for every large buffer: the recorder pins it for real-time takes only
+(live rigs, ``--realtime``), which run for long; a fast simulated take and the rest of a
+``handctl demo`` keep glibc's default (pinned, the demo took 112 s instead of 75 s).
 """
 
 from __future__ import annotations

@@ -185,7 +185,6 @@ class Recorder:
         from handctl.recording.memory import pin_mmap_threshold
         from handctl.session.writer import SessionWriter
 
-        pin_mmap_threshold()
         devices_cfg = self.rig.enabled_devices()
         if not devices_cfg:
             raise ConfigError("the rig has no enabled devices")
@@ -203,6 +202,10 @@ class Recorder:
         # A live device delivers at its own pace: the simulated ones beside it must keep it.
         realtime = self.realtime or open_ended
         context.realtime = self._realtime = realtime
+        if realtime:
+            # A live take runs for as long as the user wants: keep its memory flat (not done
+            # for fast simulated takes, where mapping every large buffer afresh costs time).
+            pin_mmap_threshold()
         self._health = health = {
             name: DeviceHealth(name, cfg.kind, clock_topic=devices[name].clock_topic())
             for name, cfg in devices_cfg.items()
