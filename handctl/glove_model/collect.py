@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
 
-from handctl.errors import CalibrationError, SessionFormatError
+from handctl.errors import CalibrationError, ConfigError, SessionFormatError
 from handctl.glove_model.dataset import GloveData, concatenate
 from handctl.glove_model.layout import GloveLayout, layout_of_session
 
@@ -209,9 +209,15 @@ def depth_data(
 
         from handctl.glove_model.label_prior import DEFAULT_LABEL_PRIOR, load_label_prior
 
-        prior = load_label_prior() if label_prior == SHIPPED else label_prior
-        assert not isinstance(prior, str)
-        prior_source = str(prior.provenance.get("name", DEFAULT_LABEL_PRIOR.name))
+        if isinstance(label_prior, str):
+            if label_prior != SHIPPED:
+                raise ConfigError(
+                    f"label_prior: a LabelPrior, {SHIPPED!r} or None, not {label_prior!r}"
+                )
+            prior, prior_source = load_label_prior(), DEFAULT_LABEL_PRIOR.name
+        else:
+            prior = label_prior
+            prior_source = str(prior.provenance.get("name", "a label prior given by the caller"))
         angle_labels = replace(
             angle_labels, angles=prior.posterior(angle_labels.angles, angle_labels.valid)
         )
