@@ -140,10 +140,11 @@ class DepthPosesAhead:
         return self._ready
 
     def close(self) -> None:
-        """Stop the child (idempotent)."""
+        """Stop the child (idempotent); later batches are estimated in process."""
         proc, self._proc = self._proc, None
         if proc is None:
             return
+        self._failed = self._failed or "closed"
         self._stop.set()
         self._go.set()
         # Read what the child still sends: its queue's feeder thread flushes before it exits.

@@ -66,6 +66,9 @@ def test_the_worker_gives_the_in_process_estimates(
     with DepthPosesAhead(take, estimator, batch=8) as ahead:
         np.testing.assert_array_equal(_replay(take, ahead), reference)
         assert ahead.fallback_batches == 0 and ahead.compute_s > 0
+    # Closed, it still answers: in process.
+    np.testing.assert_array_equal(_replay(take, ahead), reference)
+    assert ahead.fallback_batches > 0
     # Set up for one take, used on another: every frame's fingerprint differs, and the
     # estimates are still the in-process estimator's.
     with DepthPosesAhead(take, estimator, batch=8) as ahead:
