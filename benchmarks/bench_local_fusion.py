@@ -18,27 +18,35 @@ joint angle over time for depth, glove, merged and truth, with the mean α).
 Held-out users (``--demo DIR...``): folders written by ``handctl demo --subject NAME --out DIR``
 (a new user taken through the whole pipeline: calibration take, glove side-tuned on its depth
 labels, separate test take). On each test take: the depth network, the user's side-tuned glove
-(interpolated at the camera frames' capture times, as the fusion engine does), the profile's
-hand shape, and the merge by the paper's α rule and by the per-angle error model
-(:mod:`handctl.fusion.error_model`; the shipped one, or ``--error-model PATH``), scored as
-``handctl eval`` scores ``local``. Merged and glove count on every camera frame, depth where it
-found a hand; ``merged_error_model_alpha_fingers`` is the error model with
-``ambiguous_finger="alpha"`` (ambiguous fingers merged by their low α, not replaced by the
-glove). ``oracle_pick_better`` picks per frame and angle whichever source is nearer the
-truth (uses truth: a bound, not a method).
+(interpolated at the camera frames' capture times, as the fusion engine does; ``glove_raw``),
+the same glove recalibrated as the engine's default learned merge does (``glove``;
+:mod:`handctl.fusion.learned_merge`, the shipped one or ``--learned PATH``), the profile's hand
+shape, and the merge by the learned merge (``merged_learned``, the engine's default), by the
+per-angle error model on the glove as it comes (``merged_error_model``;
+:mod:`handctl.fusion.error_model`, the shipped one or ``--error-model PATH``) and by the paper's
+α rule (``merged_alpha``), scored as ``handctl eval`` scores ``local``. Merged and glove count on
+every camera frame, depth where it found a hand. ``over_best_single`` is against the better of
+depth and the *recalibrated* glove (what the engine's glove source is), and
+``joint_mae_over_glove_raw`` against the glove as it comes. ``oracle_pick_better`` picks per frame
+and angle whichever of depth and recalibrated glove is nearer the truth (uses truth: a bound, not
+a method).
 
-Fitting (``--fit DIR... --out PATH``): the error model from demo folders of *training* subjects
+Fitting (``--fit DIR... --out PATH``): the learned merge from demo folders of *training* subjects
 (``train-NNNN``, the users the depth network and the base glove were trained on; other names
-are refused: the no-leak rule), written as JSON (the shipped table is
-``handctl/fusion/error_models/default.json``).
+are refused: the no-leak rule): the recalibration on every camera frame, then the merge on the
+merged frames with the recalibrated glove, written as JSON (the shipped one is
+``handctl/fusion/error_models/learned_merge.json``). ``--fit-error-model DIR...`` fits the
+per-angle error model the same way (``handctl/fusion/error_models/default.json``).
 
-Depth tracks are cached as ``DIR/test.track.npz`` (``--no-cache`` recomputes them).
+Depth tracks are cached as ``DIR/test.track.npz``, the glove's angles, truth and the hand shape
+at the camera frames as ``DIR/test.inputs.npz`` (``--no-cache`` recomputes both from the take).
 
 Prints one JSON object.
 
 Run: ``python benchmarks/bench_local_fusion.py [--frames N]
 [--session TAKE.mcap --subject NAME [--plot fig8.png] [--seed S]]
-[--demo DIR... [--error-model PATH]] [--fit DIR... --out PATH]``
+[--demo DIR... [--learned PATH] [--error-model PATH]]
+[--fit DIR... --out PATH] [--fit-error-model DIR... --out PATH]``
 """
 
 from __future__ import annotations
@@ -60,6 +68,12 @@ from handctl.body.hand import (
     sample_angles,
 )
 from handctl.fusion.error_model import AngleErrorModel, fit_error_model, load_error_model
+from handctl.fusion.learned_merge import (
+    LearnedMerge,
+    fit_glove_recalibration,
+    fit_merge_weights,
+    load_learned_merge,
+)
 from handctl.fusion.local import (
     LocalFusionParams,
     angle_accuracy,
@@ -342,14 +356,16 @@ def _interp_rows(t_query: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.n
     return np.stack([np.interp(x, tt, values[:, k]) for k in range(values.shape[1])], axis=-1)
 
 
-def demo_inputs(folder: Path, cache: bool = True) -> dict[str, Any]:
-    """The local fusion's inputs on a demo folder's test take, with truth (module docstring)."""
-    from handctl.calibration.profile import CalibrationProfile
-    from handctl.glove_model.labels import read_glove
-    from handctl.glove_model.model import load_glove_model
+def demo_inputs(
+    folder: Path, cache: bool = True, learned: LearnedMerge | None = None
+) -> dict[str, Any]:
+    """The local fusion's inputs on a demo folder's test take, with truth (module docstring).
+
+    ``glove_raw`` is the side-tuned glove's output; ``glove`` is what the fusion engine merges:
+    the same, recalibrated by ``learned`` (:class:`RecalibratedGlove`) when given.
+    """
     from handctl.perception.track import DepthTrack, estimate_depth_track
 
-    subject = _demo_subject(folder)
     take = folder / "sessions" / "test.mcap"
     cached = folder / "test.track.npz"
     if cache and cached.is_file():
@@ -367,6 +383,58 @@ def demo_inputs(folder: Path, cache: bool = True) -> dict[str, Any]:
                 amb=track.hand_ambiguous,
                 fing=track.finger_ambiguous,
             )
+    side = folder / "test.inputs.npz"
+    if cache and side.is_file():
+        z = np.load(side)
+        subject, glove, truth = str(z["subject"]), z["glove"], z["truth"]
+        shape = HandShape(z["bones"], z["offsets"], float(z["width"]), z["palm"])
+    else:
+        subject, glove, truth, shape = _glove_truth_shape(folder, take, track)
+        if cache:
+            np.savez(
+                side,
+                subject=subject,
+                glove=glove,
+                truth=truth,
+                bones=shape.bone_lengths_m,
+                offsets=shape.base_offsets_m,
+                width=shape.wrist_width_m,
+                palm=shape.palm_centre_m,
+            )
+    # A frame without a glove pose (a reading lost) takes the nearest one, as the engine does;
+    # truth is held at the ends, as _truth_capture does.
+    glove, truth = _nearest_fill(glove), _nearest_fill(truth)
+    return {
+        "subject": subject,
+        "track": track,
+        "shape": shape,
+        "glove_raw": glove,
+        "glove": glove if learned is None else learned.recalibrate_glove(glove),
+        "truth": truth,
+    }
+
+
+def _nearest_fill(rows: np.ndarray) -> np.ndarray:
+    """Rows (N, K) with a non-finite value replaced by the nearest finite row."""
+    bad = ~np.isfinite(rows).all(axis=1)
+    if not bad.any() or bad.all():
+        return rows
+    good = np.flatnonzero(~bad)
+    near = good[np.abs(good[None, :] - np.flatnonzero(bad)[:, None]).argmin(axis=1)]
+    out = rows.copy()
+    out[bad] = rows[near]
+    return out
+
+
+def _glove_truth_shape(
+    folder: Path, take: Path, track: Any
+) -> tuple[str, np.ndarray, np.ndarray, HandShape]:
+    """The side-tuned glove and the truth at the camera frames' capture times, the hand shape."""
+    from handctl.calibration.profile import CalibrationProfile
+    from handctl.glove_model.labels import read_glove
+    from handctl.glove_model.model import load_glove_model
+
+    subject = _demo_subject(folder)
     profile = CalibrationProfile.load(folder / "subjects" / subject / "calibration.toml")
     glove_model = load_glove_model(folder / "subjects" / subject / "glove" / "side.pt")
     t_glove, readings, names = read_glove(take)
@@ -374,19 +442,13 @@ def demo_inputs(folder: Path, cache: bool = True) -> dict[str, Any]:
         readings = readings[:, glove_model.layout.reorder_from(names)]
     t_cap = track.log_time_ns - CAMERA_LATENCY_NS
     glove = _interp_rows(t_cap, t_glove - GLOVE_LATENCY_NS, glove_model.predict(readings))
-    return {
-        "subject": subject,
-        "track": track,
-        "shape": profile.bones().shape,
-        "glove": glove,
-        "truth": _truth_capture(take, t_cap),
-    }
+    return subject, glove, _truth_capture(take, t_cap), profile.bones().shape
 
 
-def _fuse(inp: dict[str, Any], params: LocalFusionParams) -> Any:
+def _fuse(inp: dict[str, Any], params: LocalFusionParams, glove: str = "glove") -> Any:
     track = inp["track"]
     return fuse_local_batch(
-        inp["glove"],
+        inp[glove],
         inp["shape"],
         joints_Sc=track.joints_Sc,
         alpha=track.alpha,
@@ -398,17 +460,22 @@ def _fuse(inp: dict[str, Any], params: LocalFusionParams) -> Any:
 
 
 def _scores(inp: dict[str, Any], merged: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Accuracy of every source; ratios against the better of depth and the fusion's glove."""
     from handctl.body.hand import inverse_kinematics
 
     track, truth = inp["track"], inp["truth"]
     depth = np.full_like(truth, np.nan)
     ok = track.found & np.isfinite(track.joints_Sc).all(axis=(1, 2))
     depth[ok] = inverse_kinematics(track.joints_Sc[ok], inp["shape"])
-    out: dict[str, Any] = {}
     single = {"depth": depth, "glove": inp["glove"]}
-    acc = {k: angle_accuracy(v, truth) for k, v in {**single, **merged}.items()}
+    acc = {
+        k: angle_accuracy(v, truth)
+        for k, v in {**single, "glove_raw": inp["glove_raw"], **merged}.items()
+    }
     best_mae = min(acc[k]["joint_mae_rad"] for k in single)
     best_dev = min(acc[k]["mean_angle_dev_rad"]["mean"] for k in single)  # type: ignore[index]
+    raw_mae = acc["glove_raw"]["joint_mae_rad"]
+    out: dict[str, Any] = {}
     for k, a in acc.items():
         out[k] = {
             "joint_mae_rad": a["joint_mae_rad"],
@@ -419,22 +486,32 @@ def _scores(inp: dict[str, Any], merged: dict[str, np.ndarray]) -> dict[str, Any
                 "joint_mae": a["joint_mae_rad"] / best_mae,  # type: ignore[operator]
                 "mean_angle_dev": a["mean_angle_dev_rad"]["mean"] / best_dev,  # type: ignore[index]
             }
+            out[k]["joint_mae_over_glove_raw"] = a["joint_mae_rad"] / raw_mae  # type: ignore[operator]
     return out
 
 
-def demo_accuracy(folders: list[Path], model: AngleErrorModel, cache: bool) -> dict[str, Any]:
-    """Paper α rule against the error-model merge on held-out demo folders."""
+_VARIANTS = (
+    "merged_learned",
+    "merged_error_model",
+    "merged_alpha",
+    "oracle_pick_better",
+)
+
+
+def demo_accuracy(
+    folders: list[Path], learned: LearnedMerge, model: AngleErrorModel, cache: bool
+) -> dict[str, Any]:
+    """The learned merge, the error-model merge and the paper's α rule on held-out users."""
     rows = []
     for folder in folders:
-        inp = demo_inputs(folder, cache)
-        alpha_rule = _fuse(inp, LocalFusionParams())
-        with_model = _fuse(inp, LocalFusionParams(error_model=model))
-        model_alpha_fingers = _fuse(
-            inp, LocalFusionParams(error_model=model, ambiguous_finger="alpha")
-        )
+        inp = demo_inputs(folder, cache, learned)
+        with_learned = _fuse(inp, LocalFusionParams(error_model=learned))
+        # The error model and the α rule were the merges of the glove as it comes.
+        with_model = _fuse(inp, LocalFusionParams(error_model=model), "glove_raw")
+        alpha_rule = _fuse(inp, LocalFusionParams(), "glove_raw")
         merged_mode = alpha_rule.hand_mode == "merged"
         # A bound: per frame and angle whichever source is nearer the truth.
-        pick = alpha_rule.depth_angles.copy()
+        pick = with_learned.depth_angles.copy()
         near = np.abs(pick - inp["truth"]) < np.abs(inp["glove"] - inp["truth"])
         pick = np.where(merged_mode[:, None] & near, pick, inp["glove"])
         rows.append(
@@ -446,52 +523,106 @@ def demo_accuracy(folders: list[Path], model: AngleErrorModel, cache: bool) -> d
                 "local": _scores(
                     inp,
                     {
-                        "merged_alpha": alpha_rule.angles,
+                        "merged_learned": with_learned.angles,
                         "merged_error_model": with_model.angles,
-                        "merged_error_model_alpha_fingers": model_alpha_fingers.angles,
+                        "merged_alpha": alpha_rule.angles,
                         "oracle_pick_better": pick,
                     },
                 ),
             }
         )
-    mean = {
+    mean: dict[str, Any] = {
         k: {
             m: float(np.mean([r["local"][k]["over_best_single"][m] for r in rows]))
             for m in ("joint_mae", "mean_angle_dev")
         }
-        for k in (
-            "merged_alpha",
-            "merged_error_model",
-            "merged_error_model_alpha_fingers",
-            "oracle_pick_better",
-        )
+        for k in _VARIANTS
     }
-    return {"error_model": dict(model.provenance), "users": rows, "mean_over_best_single": mean}
+    for k in ("glove", *_VARIANTS):
+        raw = [
+            r["local"][k]["joint_mae_rad"] / r["local"]["glove_raw"]["joint_mae_rad"] for r in rows
+        ]
+        mean.setdefault(k, {})["joint_mae_over_glove_raw"] = float(np.mean(raw))
+    return {
+        "learned_merge": dict(learned.provenance),
+        "error_model": dict(model.provenance),
+        "users": rows,
+        "mean_over_best_single": mean,
+    }
 
 
-def fit_from_demos(folders: list[Path], out: Path, cache: bool) -> dict[str, Any]:
-    """Fit the error model on training subjects' demo folders and write it (module docstring)."""
-    from handctl.provenance import git_revision
-
-    glove, depth, truth, alpha, subjects = [], [], [], [], []
-    reduction = "mean"
-    for folder in folders:
-        inp = demo_inputs(folder, cache)
+def _training_inputs(folders: list[Path], cache: bool) -> list[dict[str, Any]]:
+    inputs = [demo_inputs(folder, cache) for folder in folders]
+    for folder, inp in zip(folders, inputs, strict=True):
         if not inp["subject"].startswith(TRAINING_PREFIX):
             raise SystemExit(
                 f"{folder}: subject {inp['subject']!r} is not a training subject "
-                f"({TRAINING_PREFIX}NNNN); its truth may not be used for the error model"
+                f"({TRAINING_PREFIX}NNNN); its truth may not be used for fitting"
             )
-        # Ambiguous fingers are fitted by their α too, so that every bin has frames.
-        fused = _fuse(inp, LocalFusionParams(ambiguous_finger="alpha"))
+    return inputs
+
+
+def _fit_provenance(inputs: list[dict[str, Any]], fitted_by: str, frames: str) -> dict[str, Any]:
+    from handctl.provenance import git_revision
+
+    return {
+        "subjects": [inp["subject"] for inp in inputs],
+        "takes": "handctl demo per subject: calibration (protocol, seed 1), side-tuned "
+        f"glove on its depth labels, test take (protocol, seed 3); {frames}",
+        "fitted_by": fitted_by,
+        "git_revision": git_revision(),
+    }
+
+
+def fit_learned_from_demos(folders: list[Path], out: Path, cache: bool) -> dict[str, Any]:
+    """Fit the learned merge on training subjects' demo folders and write it (module docstring)."""
+    inputs = _training_inputs(folders, cache)
+    A = fit_glove_recalibration(
+        np.concatenate([inp["glove"] for inp in inputs]),
+        np.concatenate([inp["truth"] for inp in inputs]),
+    )
+    # The merge is fitted on what the engine gives it: the recalibrated glove, the depth angles
+    # on the bases merged with it, and the per-angle α it passes on (a zero merge returns them).
+    stage = LearnedMerge(A, np.zeros((4 * N_ANGLES, N_ANGLES)))
+    glove, depth, truth, alpha = [], [], [], []
+    for inp in inputs:
+        inp["glove"] = stage.recalibrate_glove(inp["glove_raw"])
+        fused = _fuse(inp, LocalFusionParams(error_model=stage))
         m = fused.hand_mode == "merged"
-        track = inp["track"]
-        a = np.where(np.isfinite(track.joints_Sc).all(axis=-1), track.alpha, 0.0)[m]
         glove.append(inp["glove"][m])
         depth.append(fused.depth_angles[m])
         truth.append(inp["truth"][m])
+        alpha.append(fused.alpha_used[m])
+    M = fit_merge_weights(
+        np.concatenate(glove), np.concatenate(depth), np.concatenate(truth), np.concatenate(alpha)
+    )
+    prov = _fit_provenance(
+        inputs,
+        "benchmarks/bench_local_fusion.py --fit",
+        "recalibration on every camera frame, merge on the merged frames",
+    )
+    prov["frames"] = int(sum(len(inp["truth"]) for inp in inputs))
+    prov["merge_frames"] = int(sum(len(x) for x in glove))
+    learned = LearnedMerge(A, M, ("side",), "min", prov)
+    learned.save(out)
+    return {"written": str(out), "subjects": prov["subjects"], "merge_frames": prov["merge_frames"]}
+
+
+def fit_from_demos(folders: list[Path], out: Path, cache: bool) -> dict[str, Any]:
+    """Fit the per-angle error model on training subjects' demo folders and write it."""
+    inputs = _training_inputs(folders, cache)
+    glove, depth, truth, alpha = [], [], [], []
+    reduction = "mean"
+    for inp in inputs:
+        # Ambiguous fingers are fitted by their α too, so that every bin has frames.
+        fused = _fuse(inp, LocalFusionParams(ambiguous_finger="alpha"), "glove_raw")
+        m = fused.hand_mode == "merged"
+        track = inp["track"]
+        a = np.where(np.isfinite(track.joints_Sc).all(axis=-1), track.alpha, 0.0)[m]
+        glove.append(inp["glove_raw"][m])
+        depth.append(fused.depth_angles[m])
+        truth.append(inp["truth"][m])
         alpha.append(angle_alpha(a, reduction))
-        subjects.append(inp["subject"])
     model = fit_error_model(
         np.concatenate(glove),
         np.concatenate(depth),
@@ -499,18 +630,14 @@ def fit_from_demos(folders: list[Path], out: Path, cache: bool) -> dict[str, Any
         np.concatenate(alpha),
         alpha_reduction=reduction,
         objective="variance",
-        provenance={
-            "subjects": subjects,
-            "takes": "handctl demo per subject: calibration (protocol, seed 1), side-tuned "
-            "glove on its depth labels, test take (protocol, seed 3); merged frames only",
-            "fitted_by": "benchmarks/bench_local_fusion.py --fit",
-            "git_revision": git_revision(),
-        },
+        provenance=_fit_provenance(
+            inputs, "benchmarks/bench_local_fusion.py --fit-error-model", "merged frames only"
+        ),
     )
     model.save(out)
     return {
         "written": str(out),
-        "subjects": subjects,
+        "subjects": list(model.provenance["subjects"]),
         "frames": int(model.provenance["frames"]),
         "mean_weight": float(model.weight.mean()),
     }
@@ -525,18 +652,29 @@ def main() -> None:
     ap.add_argument("--plot", type=Path, help="write the Fig. 8 plot here (with --session)")
     ap.add_argument("--demo", type=Path, nargs="+", help="held-out users' handctl demo folders")
     ap.add_argument("--error-model", type=Path, help="error model for --demo; default: shipped")
-    ap.add_argument("--fit", type=Path, nargs="+", help="training users' demo folders to fit on")
-    ap.add_argument("--out", type=Path, help="where --fit writes the error model (JSON)")
+    ap.add_argument("--learned", type=Path, help="learned merge for --demo; default: shipped")
+    ap.add_argument(
+        "--fit", type=Path, nargs="+", help="training users' demo folders: fit the learned merge"
+    )
+    ap.add_argument(
+        "--fit-error-model", type=Path, nargs="+", help="the same, fit the per-angle error model"
+    )
+    ap.add_argument("--out", type=Path, help="where --fit / --fit-error-model write (JSON)")
     ap.add_argument("--no-cache", action="store_true", help="recompute the depth tracks")
     args = ap.parse_args()
-    if args.fit:
+    if args.fit or args.fit_error_model:
         if args.out is None:
-            ap.error("--fit needs --out")
-        print(json.dumps(_round(fit_from_demos(args.fit, args.out, not args.no_cache)), indent=2))
+            ap.error("--fit / --fit-error-model need --out")
+        if args.fit:
+            fitted = fit_learned_from_demos(args.fit, args.out, not args.no_cache)
+        else:
+            fitted = fit_from_demos(args.fit_error_model, args.out, not args.no_cache)
+        print(json.dumps(_round(fitted), indent=2))
         return
     if args.demo:
+        learned = load_learned_merge(args.learned)
         model = load_error_model(args.error_model)
-        report = demo_accuracy(args.demo, model, not args.no_cache)
+        report = demo_accuracy(args.demo, learned, model, not args.no_cache)
         print(json.dumps(_round(report), indent=2))
         return
 

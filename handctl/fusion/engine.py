@@ -135,9 +135,9 @@ class StreamLatencies:
 
 
 def _default_local_params() -> LocalFusionParams:
-    from handctl.fusion.error_model import load_error_model
+    from handctl.fusion.learned_merge import load_learned_merge
 
-    return LocalFusionParams(error_model=load_error_model())
+    return LocalFusionParams(error_model=load_learned_merge())
 
 
 @dataclass(frozen=True)
@@ -162,8 +162,10 @@ class FusionParams:
         A camera frame is merged with the glove pose interpolated between the readings around
         it when they are at most this far apart, else with the nearer one, s.
     local : LocalFusionParams
-        Choices of the local fusion; by default its angles are merged by the shipped error model
-        (:func:`handctl.fusion.error_model.load_error_model`, fitted on training subjects only).
+        Choices of the local fusion; by default its angles are merged by the shipped learned
+        merge (:func:`handctl.fusion.learned_merge.load_learned_merge`, fitted on training
+        subjects only), whose glove recalibration :func:`handctl.fusion.setup` puts in the glove
+        path of the personalised glove models it was fitted for.
     """
 
     latencies: StreamLatencies = field(default_factory=StreamLatencies)

@@ -34,7 +34,10 @@ finger and hand ambiguity of Sec. 4.1), the glove pose (21 angles) and the subje
    With ``LocalFusionParams(error_model=...)`` (:mod:`handctl.fusion.error_model`) ``w`` is
    instead the minimum-variance weight of the two sources' per-angle error statistics at the
    angle's α (fitted on training subjects), 0 at α = 0: the paper's α rule trusts a confident
-   depth angle fully even where it is worse than the glove's.
+   depth angle fully even where it is worse than the glove's. With
+   ``LocalFusionParams(error_model=LearnedMerge)`` (:mod:`handctl.fusion.learned_merge`, the
+   engine's default) each angle is the glove's plus a linear correction from the whole hand's
+   confidence-gated disagreement, fitted on training subjects; 0 at α = 0 as well.
 5. **Ambiguity.** An ambiguous finger takes the glove angles and the aligned glove base (α = 0 on
    all its joints); an ambiguous hand, a frame without a depth pose, or one with fewer than three
    usable alignment nodes takes the glove pose whole, placed at the fallback pose if one is given
@@ -81,6 +84,7 @@ from handctl.body.hand import (
 )
 from handctl.errors import ShapeError
 from handctl.fusion.error_model import AngleErrorModel
+from handctl.fusion.learned_merge import LearnedMerge
 from handctl.geometry.alignment import kabsch
 from handctl.geometry.checks import FloatArray, check_rotation_matrix, check_shape
 from handctl.perception.confidence import (
@@ -159,22 +163,27 @@ class LocalFusionParams:
         ``"alpha"``: the finger flags are ignored and the finger is merged by its α like any
         other (its α is low anyway); for depth networks whose low-α joints are still better
         than the glove (see the benchmark).
-    error_model : AngleErrorModel, optional
+    error_model : AngleErrorModel or LearnedMerge, optional
         Merge the angles by this table's minimum-variance weights
-        (:meth:`~handctl.fusion.error_model.AngleErrorModel.merge`; ``angle_alpha`` is then
-        the table's own ``alpha_reduction``) instead of by α. None: the paper's α rule.
-        :func:`~handctl.fusion.error_model.load_error_model` gives the shipped table.
+        (:meth:`~handctl.fusion.error_model.AngleErrorModel.merge`) or by the learned linear
+        correction (:meth:`~handctl.fusion.learned_merge.LearnedMerge.merge`) instead of by α;
+        ``angle_alpha`` is then the model's own ``alpha_reduction``. None: the paper's α rule.
+        :func:`~handctl.fusion.learned_merge.load_learned_merge` and
+        :func:`~handctl.fusion.error_model.load_error_model` give the shipped ones.
     """
 
     alignment_weight_floor: float = 0.05
     angle_alpha: Literal["min", "mean", "product"] = "min"
     ambiguous_finger: Literal["glove", "alpha"] = "glove"
-    error_model: AngleErrorModel | None = None
+    error_model: AngleErrorModel | LearnedMerge | None = None
 
     def __post_init__(self) -> None:
-        if self.error_model is not None and not isinstance(self.error_model, AngleErrorModel):
+        if self.error_model is not None and not isinstance(
+            self.error_model, AngleErrorModel | LearnedMerge
+        ):
             raise ShapeError(
-                f"error_model must be an AngleErrorModel, got {type(self.error_model).__name__}"
+                "error_model must be an AngleErrorModel or a LearnedMerge, got "
+                f"{type(self.error_model).__name__}"
             )
         if not 0.0 < self.alignment_weight_floor <= 1.0:
             raise ShapeError(

@@ -25,6 +25,9 @@ What each part comes from, in order of preference (recorded in :attr:`SetupSourc
   nominal 25 ms;
 * hand shape: the profile's ``bones`` step; else :func:`handctl.body.hand.default_hand_shape`;
 * glove model: the subject's personal model (``side``, then ``fine``); else the shipped base.
+  With the default learned merge a ``side`` model's angles pass through its glove
+  recalibration (:class:`~handctl.fusion.learned_merge.RecalibratedGlove`): the fusion's glove
+  source, in view and out of it, is the recalibrated one.
 
 Only sensor topics and non-truth metadata records are read (the no-leak rule).
 """
@@ -42,6 +45,7 @@ import numpy as np
 from handctl.errors import CalibrationError, ConfigError, HandctlError
 from handctl.fusion.engine import FusionParams, FusionSetup
 from handctl.fusion.global_ekf import BodyCalibration, EkfNoise
+from handctl.fusion.learned_merge import LearnedMerge, RecalibratedGlove
 
 if TYPE_CHECKING:
     from handctl.calibration.profile import CalibrationProfile
@@ -354,6 +358,10 @@ def _assemble(
             raise ConfigError(f"no glove model for fusion: {exc}") from None
 
     prm = FusionParams() if params is None else params
+    learned = prm.local.error_model
+    if isinstance(learned, LearnedMerge) and RecalibratedGlove.applies(glove, learned):
+        glove = RecalibratedGlove(glove, learned)
+        glove_src += ", recalibrated (learned merge)"
     if lag_s is not None and math.isfinite(lag_s) and 0 <= prm.latencies.imu_s + lag_s < 1:
         latencies = replace(prm.latencies, camera_s=prm.latencies.imu_s + lag_s)
         lag_src = f"profile (lag_s {lag_s * 1e3:.1f} ms)"

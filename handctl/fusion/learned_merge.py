@@ -1,0 +1,427 @@
+"""A learned local merge: a cross-user recalibration of the glove and a linear depth correction.
+
+Two linear maps, both fitted on *training* subjects only (written by
+``benchmarks/bench_local_fusion.py --fit``; the shipped one is
+``error_models/learned_merge.json``, :func:`load_learned_merge`):
+
+* **Glove recalibration** ``g' = g + [g, 1] A`` (A: 22 × 21). A personalised glove is trained on
+  the user's depth labels, so it inherits what those labels get wrong for every user alike (the
+  depth network's pose-dependent bias, the label prior's pull to the mean pose); an affine map of
+  all 21 angles fitted across users against truth removes the common part. It is part of the
+  glove path (:class:`RecalibratedGlove`): every glove estimate, in view or not, and the
+  ``glove`` figures of ``handctl eval`` are the recalibrated ones, so the merge below is judged
+  against the better glove. It applies to the glove model kinds it was fitted on
+  (:attr:`LearnedMerge.glove_kinds`, personalised ``side`` models) and to no others.
+* **Merge** ``theta = g' + c`` with ``c = F(g', theta_d, a) M`` (M: 84 × 21) and the features,
+  per angle j, ``a_j wrap(theta_d,j - g'_j)``, ``a_j``, ``a_j g'_j`` and ``a_j^2 theta_d,j``:
+  every feature is gated by the angle's confidence ``a_j`` (:func:`handctl.fusion.local.angle_alpha`
+  of the joints it depends on), so a joint without confidence, and every angle of an ambiguous
+  finger (whose α the local fusion sets to 0), contributes nothing; an angle whose own
+  confidence is 0 keeps the glove's value (the paper's α = 0 limit). Each angle's correction may
+  use the whole hand's disagreement: the errors of the depth angles are correlated across joints
+  (a finger's DIP error follows its PIP's), which a per-angle weight cannot use.
+
+Both are fitted (:func:`fit_glove_recalibration`, then :func:`fit_merge_weights` on the
+recalibrated glove) by least absolute deviations (the evaluation's metric is a mean absolute error),
+smoothed (``sqrt(r^2 + eps^2)``) and ridge-regularised, from the least-squares solution.
+
+A correction is capped at :data:`MAX_CORRECTION_RAD` per angle: a linear map fitted on training
+users is not trusted far outside what it saw.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from handctl.body.hand import N_ANGLES
+from handctl.errors import ConfigError, ShapeError
+from handctl.geometry.checks import FloatArray, check_shape
+
+__all__ = [
+    "LEARNED_MERGE_FORMAT",
+    "MAX_CORRECTION_RAD",
+    "LearnedMerge",
+    "RecalibratedGlove",
+    "fit_glove_recalibration",
+    "fit_merge_weights",
+    "load_learned_merge",
+    "merge_features",
+]
+
+LEARNED_MERGE_FORMAT = "handctl learned_merge v1"
+MAX_CORRECTION_RAD = 0.5
+_N_GLOVE_FEATURES = N_ANGLES + 1
+_N_MERGE_FEATURES = 4 * N_ANGLES
+_SHIPPED = "learned_merge.json"
+_EPS_RAD = 0.01
+
+
+def _wrap(x: FloatArray) -> FloatArray:
+    return (x + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def _angles(x: ArrayLike, name: str) -> FloatArray:
+    """``x`` as float64 of shape (..., 21); non-finite values allowed (the callers decide)."""
+    try:
+        arr = np.asarray(x, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise ShapeError(f"{name} must be numeric angles") from None
+    if arr.ndim < 1 or arr.shape[-1] != N_ANGLES:
+        raise ShapeError(f"{name} must have shape (..., {N_ANGLES}), got {arr.shape}")
+    return arr
+
+
+def _glove_features(g: FloatArray) -> FloatArray:
+    return np.concatenate([g, np.ones((g.shape[0], 1))], axis=1)
+
+
+def merge_features(glove: ArrayLike, depth: ArrayLike, alpha_angle: ArrayLike) -> FloatArray:
+    """The merge's features (module docstring), gated by each angle's confidence.
+
+    Parameters
+    ----------
+    glove : array_like, shape (N, 21), rad
+        Recalibrated glove angles, finite.
+    depth : array_like, shape (N, 21), rad
+        Depth angles; non-finite entries count only where their confidence is 0.
+    alpha_angle : array_like, shape (N, 21)
+        Per-angle confidence in [0, 1].
+
+    Returns
+    -------
+    ndarray, shape (N, 84)
+        ``[a wrap(d - g), a, a g, a^2 d]``, zero for every angle with ``a = 0``.
+    """
+    g = _angles(glove, "glove")
+    d = _angles(depth, "depth")
+    a = check_shape(alpha_angle, (N_ANGLES,), "alpha_angle")
+    if g.ndim != 2 or d.shape != g.shape or a.shape != g.shape:
+        raise ShapeError(
+            f"glove, depth and alpha_angle must share a shape (N, {N_ANGLES}), got "
+            f"{g.shape}, {d.shape}, {a.shape}"
+        )
+    if np.any((a < 0.0) | (a > 1.0)):
+        raise ShapeError("alpha_angle must lie in [0, 1]")
+    if not np.isfinite(g).all():
+        raise ShapeError("glove angles must be finite")
+    if not np.isfinite(d[a > 0]).all():
+        raise ShapeError("depth angles must be finite where their confidence is above 0")
+    d = np.where(a > 0, d, 0.0)
+    return np.concatenate([a * _wrap(d - g), a, a * g, a * a * d], axis=1)
+
+
+@dataclass(frozen=True, eq=False)
+class LearnedMerge:
+    """The fitted glove recalibration and merge (module docstring).
+
+    Attributes
+    ----------
+    glove_weights : ndarray, shape (22, 21)
+        ``A``: correction of the glove angles from ``[g, 1]``, rad per rad (last row rad).
+    merge_weights : ndarray, shape (84, 21)
+        ``M``: correction of the recalibrated glove angles from :func:`merge_features`.
+    glove_kinds : tuple of str
+        Glove model kinds (``GloveModel.kind``) the recalibration was fitted on and applies to.
+    alpha_reduction : {"min", "mean", "product"}
+        How the joint α an angle depends on become its α.
+    provenance : dict
+        Subjects, takes, frames, objective, revision.
+    """
+
+    glove_weights: FloatArray
+    merge_weights: FloatArray
+    glove_kinds: tuple[str, ...] = ("side",)
+    alpha_reduction: Literal["min", "mean", "product"] = "min"
+    provenance: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for name, want in (
+            ("glove_weights", (_N_GLOVE_FEATURES, N_ANGLES)),
+            ("merge_weights", (_N_MERGE_FEATURES, N_ANGLES)),
+        ):
+            arr = np.array(getattr(self, name), dtype=np.float64)
+            if arr.shape != want or not np.isfinite(arr).all():
+                raise ShapeError(f"{name} must be finite with shape {want}, got {arr.shape}")
+            arr.setflags(write=False)
+            object.__setattr__(self, name, arr)
+        kinds = tuple(self.glove_kinds)
+        if not all(isinstance(k, str) and k for k in kinds):
+            raise ShapeError(f"glove_kinds must be non-empty strings, got {self.glove_kinds!r}")
+        object.__setattr__(self, "glove_kinds", kinds)
+        if self.alpha_reduction not in ("min", "mean", "product"):
+            raise ShapeError(
+                f"alpha_reduction must be 'min', 'mean' or 'product', got {self.alpha_reduction!r}"
+            )
+
+    def recalibrate_glove(self, glove: ArrayLike) -> FloatArray:
+        """Recalibrated glove angles; rows with a non-finite angle stay as they are.
+
+        Parameters
+        ----------
+        glove : array_like, shape (N, 21) or (21,), rad
+
+        Returns
+        -------
+        ndarray, same shape, rad
+        """
+        g = _angles(glove, "glove")
+        flat = g.reshape(-1, N_ANGLES)
+        out = flat.copy()
+        ok = np.isfinite(flat).all(axis=1)
+        corr = _glove_features(flat[ok]) @ self.glove_weights
+        out[ok] = flat[ok] + np.clip(corr, -MAX_CORRECTION_RAD, MAX_CORRECTION_RAD)
+        return out.reshape(g.shape)
+
+    def merge(
+        self, glove: ArrayLike, depth: ArrayLike, alpha_angle: ArrayLike
+    ) -> tuple[FloatArray, FloatArray]:
+        """Merged angles, and the confidence each angle was merged with.
+
+        Parameters
+        ----------
+        glove : array_like, shape (N, 21), rad
+            Recalibrated glove angles (the fusion's glove input).
+        depth : array_like, shape (N, 21), rad
+            Depth angles.
+        alpha_angle : array_like, shape (N, 21)
+            Per-angle confidence in [0, 1].
+
+        Returns
+        -------
+        angles : ndarray, shape (N, 21), rad
+        weight : ndarray, shape (N, 21)
+            The angle's confidence where it was corrected, 0 where it keeps the glove's value.
+        """
+        g = check_shape(glove, (N_ANGLES,), "glove")
+        a = np.asarray(alpha_angle, dtype=np.float64)
+        corr = merge_features(g, depth, a) @ self.merge_weights
+        corr = np.where(a > 0, np.clip(corr, -MAX_CORRECTION_RAD, MAX_CORRECTION_RAD), 0.0)
+        return g + corr, np.where(a > 0, a, 0.0)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready record (``format``, weights, kinds, provenance)."""
+        return {
+            "format": LEARNED_MERGE_FORMAT,
+            "glove_kinds": list(self.glove_kinds),
+            "alpha_reduction": self.alpha_reduction,
+            "glove_weights": [[round(float(v), 7) for v in r] for r in self.glove_weights],
+            "merge_weights": [[round(float(v), 7) for v in r] for r in self.merge_weights],
+            "provenance": dict(self.provenance),
+        }
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> LearnedMerge:
+        """Inverse of :meth:`to_dict`.
+
+        Raises
+        ------
+        ConfigError
+            Another format, a missing key or bad values.
+        """
+        if data.get("format") != LEARNED_MERGE_FORMAT:
+            raise ConfigError(
+                f"not a learned merge (format {data.get('format')!r}, "
+                f"expected {LEARNED_MERGE_FORMAT!r})"
+            )
+        try:
+            return cls(
+                glove_weights=np.asarray(data["glove_weights"], dtype=np.float64),
+                merge_weights=np.asarray(data["merge_weights"], dtype=np.float64),
+                glove_kinds=tuple(data["glove_kinds"]),
+                alpha_reduction=data["alpha_reduction"],
+                provenance=dict(data.get("provenance", {})),
+            )
+        except KeyError as exc:
+            raise ConfigError(f"learned merge lacks the key {exc.args[0]!r}") from None
+        except (ShapeError, TypeError, ValueError) as exc:
+            raise ConfigError(f"learned merge: {exc}") from None
+
+    def save(self, path: str | Path) -> Path:
+        """Write :meth:`to_dict` as JSON; returns the path."""
+        p = Path(path)
+        p.parent.mkdir(parents=True, exist_ok=True)
+        p.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        return p
+
+
+class RecalibratedGlove:
+    """A glove model whose angles pass through :meth:`LearnedMerge.recalibrate_glove`.
+
+    Parameters
+    ----------
+    model : object
+        A glove model with ``predict(readings) -> (N, 21)`` (and optionally ``kind``).
+    merge : LearnedMerge
+    """
+
+    def __init__(self, model: Any, merge: LearnedMerge) -> None:
+        if not hasattr(model, "predict"):
+            raise ShapeError("RecalibratedGlove needs a model with a predict(readings) method")
+        self.model = model
+        self.merge = merge
+
+    def __repr__(self) -> str:
+        return f"RecalibratedGlove({self.model!r})"
+
+    def __getattr__(self, name: str) -> Any:
+        # layout, kind, path, ... are the wrapped model's.
+        if name in ("model", "merge"):
+            raise AttributeError(name)
+        return getattr(self.model, name)
+
+    def predict(self, readings: Any, **kwargs: Any) -> FloatArray:
+        """Recalibrated H_G angles (N, 21) rad for raw readings (N, C); see the model's."""
+        return self.merge.recalibrate_glove(self.model.predict(readings, **kwargs))
+
+    @staticmethod
+    def applies(model: Any, merge: LearnedMerge | None) -> bool:
+        """Whether ``merge`` recalibrates this model (its ``kind`` is one it was fitted on)."""
+        return merge is not None and getattr(model, "kind", None) in merge.glove_kinds
+
+
+def _lad(X: FloatArray, Y: FloatArray, ridge: float) -> FloatArray:
+    """Smoothed least absolute deviations with a ridge term, from the least-squares solution."""
+    from scipy.optimize import minimize
+
+    n, p = X.shape
+    W0 = np.linalg.solve(X.T @ X + ridge * np.eye(p), X.T @ Y)
+    shape = W0.shape
+
+    def loss(w: FloatArray) -> tuple[float, FloatArray]:
+        W = w.reshape(shape)
+        r = X @ W - Y
+        s = np.sqrt(r * r + _EPS_RAD**2)
+        f = s.sum() / n + ridge / n * float((W * W).sum())
+        grad = X.T @ (r / s) / n + 2.0 * ridge / n * W
+        return float(f), grad.ravel()
+
+    res = minimize(loss, W0.ravel(), jac=True, method="L-BFGS-B", options={"maxiter": 500})
+    return np.asarray(res.x).reshape(shape)
+
+
+def _fit_rows(*arrays: ArrayLike, names: Sequence[str]) -> list[FloatArray]:
+    out = [_angles(x, n) for x, n in zip(arrays, names, strict=True)]
+    if not (out[0].ndim == 2 and all(x.shape == out[0].shape for x in out)):
+        raise ShapeError(
+            f"{', '.join(names)} must share a shape (N, {N_ANGLES}), got "
+            f"{', '.join(str(x.shape) for x in out)}"
+        )
+    return out
+
+
+def fit_glove_recalibration(glove: ArrayLike, truth: ArrayLike, ridge: float = 1.0) -> FloatArray:
+    """The recalibration ``A`` (22, 21) from training subjects' glove angles and truth.
+
+    Parameters
+    ----------
+    glove : array_like, shape (N, 21), rad
+        The glove model's angles; rows with a non-finite angle (here or in truth) are skipped.
+    truth : array_like, shape (N, 21), rad
+    ridge : float
+        Ridge weight, > 0.
+
+    Returns
+    -------
+    ndarray, shape (22, 21)
+
+    Raises
+    ------
+    ShapeError
+        Mismatched shapes, a ridge <= 0, or too few usable frames.
+    """
+    g, t = _fit_rows(glove, truth, names=("glove", "truth"))
+    if not ridge > 0:
+        raise ShapeError(f"ridge must be > 0, got {ridge}")
+    rows = np.isfinite(g).all(axis=1) & np.isfinite(t).all(axis=1)
+    if rows.sum() <= 2 * _N_GLOVE_FEATURES:
+        raise ShapeError(f"{int(rows.sum())} usable frames; the recalibration needs more")
+    return _lad(_glove_features(g[rows]), t[rows] - g[rows], ridge)
+
+
+def fit_merge_weights(
+    glove: ArrayLike,
+    depth: ArrayLike,
+    truth: ArrayLike,
+    alpha_angle: ArrayLike,
+    ridge: float = 1.0,
+) -> FloatArray:
+    """The merge ``M`` (84, 21) from training subjects' merged frames.
+
+    Parameters
+    ----------
+    glove : array_like, shape (N, 21), rad
+        Recalibrated glove angles (:meth:`LearnedMerge.recalibrate_glove`), finite.
+    depth : array_like, shape (N, 21), rad
+        The local fusion's depth angles at those frames.
+    truth : array_like, shape (N, 21), rad
+    alpha_angle : array_like, shape (N, 21)
+        Per-angle confidence as the local fusion gives it to the merge.
+    ridge : float
+        Ridge weight, > 0.
+
+    Returns
+    -------
+    ndarray, shape (84, 21)
+
+    Raises
+    ------
+    ShapeError
+        Mismatched shapes, bad values (as :func:`merge_features`), a ridge <= 0, or too few
+        frames.
+    """
+    g, _, t, _ = _fit_rows(
+        glove, depth, truth, alpha_angle, names=("glove", "depth", "truth", "alpha_angle")
+    )
+    if not ridge > 0:
+        raise ShapeError(f"ridge must be > 0, got {ridge}")
+    if not np.isfinite(t).all():
+        raise ShapeError("truth must be finite")
+    X = merge_features(g, depth, alpha_angle)
+    if X.shape[0] <= 2 * _N_MERGE_FEATURES:
+        raise ShapeError(f"{X.shape[0]} frames; the merge needs more")
+    return _lad(X, t - g, ridge)
+
+
+def load_learned_merge(path: str | Path | None = None) -> LearnedMerge:
+    """The learned merge in ``path``, or the shipped one.
+
+    Raises
+    ------
+    ConfigError
+        An unreadable file or one that is not a learned merge.
+    """
+    if path is None:
+        return _shipped()
+    return _read(path)
+
+
+@functools.cache
+def _shipped() -> LearnedMerge:
+    return _read(None)
+
+
+def _read(path: str | Path | None) -> LearnedMerge:
+    where = str(path) if path is not None else f"shipped {_SHIPPED}"
+    try:
+        if path is None:
+            text = resources.files("handctl.fusion").joinpath("error_models", _SHIPPED).read_text()
+        else:
+            text = Path(path).read_text()
+        data = json.loads(text)
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"cannot read the learned merge {where}: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where}: not a learned merge (a JSON object is expected)")
+    try:
+        return LearnedMerge.from_dict(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{where}: {exc}") from None

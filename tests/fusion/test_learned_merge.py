@@ -1,0 +1,226 @@
+"""The learned local merge: glove recalibration and linear depth correction."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from handctl.body.hand import (
+    N_ANGLES,
+    N_JOINTS,
+    forward_kinematics,
+    hand_shape_from_anthropometry,
+    sample_angles,
+)
+from handctl.errors import ConfigError, ShapeError
+from handctl.fusion.learned_merge import (
+    MAX_CORRECTION_RAD,
+    LearnedMerge,
+    RecalibratedGlove,
+    fit_glove_recalibration,
+    fit_merge_weights,
+    load_learned_merge,
+    merge_features,
+)
+from handctl.fusion.local import LocalFusionParams, fuse_local
+from handctl.fusion.setup import build_live_setup
+
+NO_FINGER = np.zeros(5, dtype=bool)
+MIDDLE_ANGLES = list(range(9, 13))
+FINGER_ANGLES = {
+    0: range(0, 5),
+    1: range(5, 9),
+    2: range(9, 13),
+    3: range(13, 17),
+    4: range(17, 21),
+}
+
+
+def _constructed(seed: int, n: int) -> dict[str, np.ndarray]:
+    """A glove with a common gain and offset error plus noise; depth noisier at low α."""
+    rng = np.random.default_rng(seed)
+    truth = rng.uniform(-0.2, 1.2, (n, N_ANGLES))
+    glove = 0.7 * truth + 0.25 + rng.normal(0.0, 0.05, truth.shape)
+    alpha = rng.uniform(0.05, 1.0, (n, N_ANGLES))
+    depth = truth + rng.normal(0.0, 1.0, truth.shape) * (0.01 + 0.1 * (1.0 - alpha))
+    return {"truth": truth, "glove": glove, "depth": depth, "alpha": alpha}
+
+
+def _fitted(seed: int = 0) -> LearnedMerge:
+    d = _constructed(seed, 4_000)
+    A = fit_glove_recalibration(d["glove"], d["truth"])
+    stage = LearnedMerge(A, np.zeros((4 * N_ANGLES, N_ANGLES)))
+    g = stage.recalibrate_glove(d["glove"])
+    M = fit_merge_weights(g, d["depth"], d["truth"], d["alpha"])
+    return LearnedMerge(A, M, provenance={"subjects": ["constructed"]})
+
+
+def test_fit_removes_the_common_glove_error_and_the_merge_beats_the_recalibrated_glove() -> None:
+    model = _fitted(0)
+    test = _constructed(1, 3_000)
+    raw = np.abs(test["glove"] - test["truth"]).mean()
+    g = model.recalibrate_glove(test["glove"])
+    rec = np.abs(g - test["truth"]).mean()
+    # Gain and offset are gone; what is left is the noise (0.05 rad std, scaled by 1 / 0.7).
+    assert rec < 0.5 * raw
+    assert rec == pytest.approx(0.05 * np.sqrt(2 / np.pi) / 0.7, rel=0.1)
+    merged, weight = model.merge(g, test["depth"], test["alpha"])
+    assert np.abs(merged - test["truth"]).mean() < 0.85 * rec
+    np.testing.assert_array_equal(weight, test["alpha"])
+
+
+def test_recalibration_keeps_non_finite_rows_and_caps_the_correction() -> None:
+    A = np.zeros((N_ANGLES + 1, N_ANGLES))
+    A[-1] = 2.0  # a 2 rad offset: capped
+    model = LearnedMerge(A, np.zeros((4 * N_ANGLES, N_ANGLES)))
+    g = np.zeros((3, N_ANGLES))
+    g[1, 4] = np.nan
+    out = model.recalibrate_glove(g)
+    np.testing.assert_allclose(out[[0, 2]], MAX_CORRECTION_RAD)
+    assert np.isnan(out[1, 4]) and (out[1, :4] == 0.0).all()
+    assert model.recalibrate_glove(np.zeros(N_ANGLES)).shape == (N_ANGLES,)
+
+
+def test_features_are_gated_by_confidence() -> None:
+    rng = np.random.default_rng(3)
+    g = rng.uniform(0, 1, (4, N_ANGLES))
+    d = rng.uniform(0, 1, (4, N_ANGLES))
+    a = rng.uniform(0.2, 1, (4, N_ANGLES))
+    a[:, 7] = 0.0
+    d[:, 7] = np.nan  # a missing depth angle is allowed where its confidence is 0
+    f = merge_features(g, d, a).reshape(4, 4, N_ANGLES)
+    assert (f[:, :, 7] == 0.0).all()
+    assert np.isfinite(f).all()
+    d[0, 3] = np.nan
+    with pytest.raises(ShapeError, match="finite where their confidence"):
+        merge_features(g, d, a)
+    with pytest.raises(ShapeError, match=r"\[0, 1\]"):
+        merge_features(g, g, a * 2.0)
+    with pytest.raises(ShapeError, match="share a shape"):
+        merge_features(g, g[:2], a)
+
+
+def _frame(seed: int) -> tuple[Any, np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    shape = hand_shape_from_anthropometry(0.185, rng)
+    truth = 0.15 + 0.6 * sample_angles(rng).clip(-0.2, 1.0)
+    R = Rotation.random(random_state=seed).as_matrix()
+    depth = forward_kinematics(truth, shape) @ R.T + np.array([0.0, 0.05, 0.45])
+    return shape, depth + rng.normal(0.0, 0.003, depth.shape), truth + 0.2
+
+
+def test_local_fusion_with_the_shipped_merge_keeps_the_alpha_zero_and_ambiguity_limits() -> None:
+    shape, depth, glove = _frame(5)
+    params = LocalFusionParams(error_model=load_learned_merge())
+    zero = fuse_local(
+        glove,
+        shape,
+        joints_Sc=depth,
+        alpha=np.zeros(N_JOINTS),
+        finger_ambiguous=NO_FINGER,
+        hand_ambiguous=False,
+        params=params,
+    )
+    assert zero.hand_mode == "merged"
+    np.testing.assert_array_equal(zero.angles, glove)
+    np.testing.assert_array_equal(zero.alpha_used, 0.0)
+
+    amb = NO_FINGER.copy()
+    amb[2] = True
+    out = fuse_local(
+        glove,
+        shape,
+        joints_Sc=depth,
+        alpha=np.full(N_JOINTS, 0.95),
+        finger_ambiguous=amb,
+        hand_ambiguous=False,
+        params=params,
+    )
+    middle = MIDDLE_ANGLES
+    np.testing.assert_array_equal(out.angles[middle], glove[middle])
+    assert out.source[2] == "glove" and out.source[1] == "merged"
+    # The other fingers are corrected, within the cap.
+    others = [k for k in range(N_ANGLES) if k not in middle]
+    corr = np.abs(out.angles[others] - glove[others])
+    assert (corr > 0).all() and (corr <= MAX_CORRECTION_RAD + 1e-12).all()
+
+    whole = fuse_local(
+        glove, shape, joints_Sc=depth, alpha=np.ones(N_JOINTS), hand_ambiguous=True, params=params
+    )
+    assert whole.hand_mode == "glove_only"
+    np.testing.assert_array_equal(whole.angles, glove)
+
+
+class _Glove:
+    def __init__(self, kind: str) -> None:
+        self.kind = kind
+        self.layout = "layout"
+
+    def predict(self, readings: Any) -> np.ndarray:
+        return np.zeros((len(readings), N_ANGLES))
+
+
+def test_recalibrated_glove_wraps_only_the_kinds_it_was_fitted_on() -> None:
+    model = load_learned_merge()
+    side, base = _Glove("side"), _Glove("base")
+    assert RecalibratedGlove.applies(side, model)
+    assert not RecalibratedGlove.applies(base, model)
+    assert not RecalibratedGlove.applies(side, None)
+    wrapped = RecalibratedGlove(side, model)
+    assert wrapped.layout == "layout" and wrapped.kind == "side"
+    np.testing.assert_allclose(
+        wrapped.predict(np.zeros((2, 5))), model.recalibrate_glove(np.zeros((2, N_ANGLES)))
+    )
+    with pytest.raises(ShapeError, match="predict"):
+        RecalibratedGlove(object(), model)
+
+
+def test_the_fusion_setup_recalibrates_a_side_model_only() -> None:
+    records = {"trunk": {"q_G_Bt": [1.0, 0.0, 0.0, 0.0]}, "subject": {"height_m": 1.75}}
+    side, _ = build_live_setup(records, None, depth_estimator=_Depth(), glove_model=_Glove("side"))
+    assert isinstance(side.glove_model, RecalibratedGlove)
+    base, _ = build_live_setup(records, None, depth_estimator=_Depth(), glove_model=_Glove("base"))
+    assert isinstance(base.glove_model, _Glove)
+
+
+class _Depth:
+    def estimate_batch(self, frames: Any, intrinsics: Any) -> list[Any]:
+        return []
+
+
+def test_round_trip_bad_files_and_the_shipped_merge(tmp_path: Path) -> None:
+    model = _fitted(2)
+    back = load_learned_merge(model.save(tmp_path / "m.json"))
+    np.testing.assert_allclose(back.glove_weights, model.glove_weights, atol=1e-6)
+    np.testing.assert_allclose(back.merge_weights, model.merge_weights, atol=1e-6)
+    assert back.glove_kinds == ("side",) and back.provenance["subjects"] == ["constructed"]
+
+    shipped = load_learned_merge()
+    subjects = shipped.provenance["subjects"]
+    # The no-leak rule: fitted on training subjects only.
+    assert subjects and all(s.startswith("train-") for s in subjects)
+    assert shipped.provenance["merge_frames"] > 4 * N_ANGLES
+
+    record = model.to_dict()
+    for bad, match in (
+        ({**record, "format": "other"}, "not a learned merge"),
+        ({k: v for k, v in record.items() if k != "merge_weights"}, "merge_weights"),
+        ({**record, "glove_weights": [[0.0]]}, "glove_weights"),
+    ):
+        path = tmp_path / "bad.json"
+        path.write_text(json.dumps(bad))
+        with pytest.raises(ConfigError, match=match) as exc:
+            load_learned_merge(path)
+        assert "\n" not in str(exc.value)
+    (tmp_path / "broken.json").write_text("{")
+    with pytest.raises(ConfigError, match="cannot read"):
+        load_learned_merge(tmp_path / "broken.json")
+    with pytest.raises(ShapeError, match="more"):
+        fit_glove_recalibration(np.zeros((10, N_ANGLES)), np.zeros((10, N_ANGLES)))
+    with pytest.raises(ShapeError, match="error_model"):
+        LocalFusionParams(error_model="learned")  # type: ignore[arg-type]
