@@ -582,7 +582,7 @@ def fit_learned_from_demos(folders: list[Path], out: Path, cache: bool) -> dict[
         np.concatenate([inp["truth"] for inp in inputs]),
     )
     # The merge is fitted on what the engine gives it: the recalibrated glove, the depth angles
-    # on the bases merged with it, and the per-angle α it passes on (a zero merge returns them).
+    # on the bases merged with it, and the per-angle α it passes on (depth_alpha).
     stage = LearnedMerge(A, np.zeros((4 * N_ANGLES, N_ANGLES)))
     glove, depth, truth, alpha = [], [], [], []
     for inp in inputs:
@@ -592,7 +592,7 @@ def fit_learned_from_demos(folders: list[Path], out: Path, cache: bool) -> dict[
         glove.append(inp["glove"][m])
         depth.append(fused.depth_angles[m])
         truth.append(inp["truth"][m])
-        alpha.append(fused.alpha_used[m])
+        alpha.append(fused.depth_alpha[m])
     M = fit_merge_weights(
         np.concatenate(glove), np.concatenate(depth), np.concatenate(truth), np.concatenate(alpha)
     )

@@ -199,13 +199,19 @@ class LearnedMerge:
         -------
         angles : ndarray, shape (N, 21), rad
         weight : ndarray, shape (N, 21)
-            The angle's confidence where it was corrected, 0 where it keeps the glove's value.
+            Where the merged angle lies between the glove's (0) and the depth angle (1),
+            clipped to [0, 1]: the correction over the disagreement (0 where they agree to
+            1e-6 rad or the angle has no confidence).
         """
         g = check_shape(glove, (N_ANGLES,), "glove")
         a = np.asarray(alpha_angle, dtype=np.float64)
-        corr = merge_features(g, depth, a) @ self.merge_weights
+        features = merge_features(g, depth, a)
+        corr = features @ self.merge_weights
         corr = np.where(a > 0, np.clip(corr, -MAX_CORRECTION_RAD, MAX_CORRECTION_RAD), 0.0)
-        return g + corr, np.where(a > 0, a, 0.0)
+        diff = np.where(a > 0, features[:, :N_ANGLES] / np.where(a > 0, a, 1.0), 0.0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = np.where(np.abs(diff) > 1e-6, corr / diff, 0.0)
+        return g + corr, np.clip(w, 0.0, 1.0)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready record (``format``, weights, kinds, provenance)."""

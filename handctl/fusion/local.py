@@ -251,6 +251,9 @@ class LocalFusionBatch:
     depth_angles : ndarray, shape (N, 21), rad
         The depth pose's angles as measured for the merge (NaN in ``"glove_only"`` frames): the
         "depth" curve of the paper's Fig. 8.
+    depth_alpha : ndarray, shape (N, 21)
+        Each depth angle's confidence as the merge was given it (:func:`angle_alpha` of its
+        joints after the ambiguity rules; 0 in ``"glove_only"`` frames).
     """
 
     angles: FloatArray
@@ -262,6 +265,7 @@ class LocalFusionBatch:
     hand_mode: NDArray[np.str_]
     placed: NDArray[np.bool_]
     depth_angles: FloatArray
+    depth_alpha: FloatArray
 
     def __len__(self) -> int:
         return int(self.angles.shape[0])
@@ -457,6 +461,7 @@ def fuse_local_batch(
     angles = g.copy()
     alpha_used = np.zeros((n, N_ANGLES))
     depth_angles = np.full((n, N_ANGLES), np.nan)
+    depth_alpha = np.zeros((n, N_ANGLES))
     R_out = R_fb.copy()
     p_out = p_fb.copy()
     joints_out = fk_H @ np.swapaxes(R_fb, -1, -2) + p_fb[:, None, :]
@@ -497,10 +502,13 @@ def fuse_local_batch(
 
         em = prm.error_model
         if em is None:
-            w_ang = angle_alpha(a_m, prm.angle_alpha)
+            a_ang = angle_alpha(a_m, prm.angle_alpha)
+            w_ang = a_ang
             th = g[idx] + w_ang * _wrap(th_d - g[idx])
         else:
-            th, w_ang = em.merge(g[idx], th_d, angle_alpha(a_m, em.alpha_reduction))
+            a_ang = angle_alpha(a_m, em.alpha_reduction)
+            th, w_ang = em.merge(g[idx], th_d, a_ang)
+        depth_alpha[idx] = a_ang
         fk_merged = forward_kinematics(th, shape)
         angles[idx] = th
         alpha_used[idx] = w_ang
@@ -522,6 +530,7 @@ def fuse_local_batch(
         hand_mode=hand_mode,
         placed=placed,
         depth_angles=depth_angles,
+        depth_alpha=depth_alpha,
     )
 
 

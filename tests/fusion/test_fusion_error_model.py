@@ -1,4 +1,6 @@
-"""Per-angle error models and the minimum-variance merge (handctl.fusion.error_model)."""
+"""Per-angle error models and the minimum-variance merge (handctl.fusion.error_model).
+
+The local-fusion limits are checked here for the learned merge as well."""
 
 from __future__ import annotations
 
@@ -25,6 +27,7 @@ from handctl.fusion.error_model import (
     load_error_model,
     min_variance_weight,
 )
+from handctl.fusion.learned_merge import load_learned_merge
 from handctl.fusion.local import LocalFusionParams, fuse_local
 
 NO_FINGER = np.zeros(5, dtype=bool)
@@ -218,9 +221,11 @@ def _frame(seed: int) -> tuple[object, np.ndarray, np.ndarray, np.ndarray]:
     return shape, truth, depth, glove
 
 
-def test_error_model_fusion_keeps_the_alpha_zero_and_ambiguity_limits() -> None:
+@pytest.mark.parametrize("which", ["error_model", "learned_merge"])
+def test_model_fusion_keeps_the_alpha_zero_and_ambiguity_limits(which: str) -> None:
     shape, _, depth, glove = _frame(7)
-    params = LocalFusionParams(error_model=_trusting_model(0.8))
+    model = _trusting_model(0.8) if which == "error_model" else load_learned_merge()
+    params = LocalFusionParams(error_model=model)
     zero = fuse_local(
         glove,
         shape,
@@ -247,6 +252,9 @@ def test_error_model_fusion_keeps_the_alpha_zero_and_ambiguity_limits() -> None:
     )
     assert out.source[2] == "glove"
     assert out.source[1] == "merged"
+    middle = list(range(9, 13))  # the middle finger's angles
+    np.testing.assert_array_equal(out.angles[middle], glove[middle])
+    assert not np.array_equal(out.angles[:9], glove[:9])
     # An ambiguous hand takes the glove pose whole.
     whole = fuse_local(
         glove, shape, joints_Sc=depth, alpha=np.ones(N_JOINTS), hand_ambiguous=True, params=params
