@@ -255,7 +255,13 @@ class LearnedMerge:
         """Write :meth:`to_dict` as JSON; returns the path."""
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        record = self.to_dict()
+        rows = {k: record.pop(k) for k in ("glove_weights", "merge_weights")}
+        text = json.dumps(record, indent=1)[:-2]
+        for k, v in rows.items():
+            # One row of weights a line: a readable diff when the merge is refitted.
+            text += f',\n "{k}": [\n  ' + ",\n  ".join(json.dumps(r) for r in v) + "\n ]"
+        p.write_text(text + "\n}\n")
         return p
 
 
