@@ -1,6 +1,7 @@
 """Speed and accuracy of the local hand fusion (handctl.fusion.local, paper Sec. 4.3, Table 4).
 
-Speed: ``fuse_local_batch`` over N frames against ``fuse_local`` called frame by frame, in the
+Speed: ``fuse_local_batch`` over N frames against ``fuse_local`` called frame by frame (both with
+the engine's default merge, :mod:`handctl.fusion.learned_merge`), in the
 same process on one core (BLAS and OpenMP pools limited to one thread). The frames are the
 subject's hand at random poses with noisy depth joints, random α (a quarter of the frames
 ambiguous) and a noisy glove pose. Target: at most 1 ms per frame.
@@ -132,18 +133,24 @@ def _speed_frames(n: int, shape: HandShape, seed: int) -> dict[str, np.ndarray]:
 
 
 def speed(n: int, shape: HandShape, seed: int = 0, repeats: int = 5) -> dict[str, Any]:
-    """Median ms per frame of the batch and the frame-by-frame paths; they must agree."""
+    """Median ms per frame of the batch and the frame-by-frame paths (with the engine's default
+    merge, the learned one); they must agree."""
     f = _speed_frames(n, shape, seed)
+    prm = LocalFusionParams(error_model=load_learned_merge())
     batch_s = []
     for _ in range(repeats):
         t0 = time.perf_counter()
-        out = fuse_local_batch(f["glove"], shape, joints_Sc=f["joints"], alpha=f["alpha"])
+        out = fuse_local_batch(
+            f["glove"], shape, joints_Sc=f["joints"], alpha=f["alpha"], params=prm
+        )
         batch_s.append(time.perf_counter() - t0)
     m = min(n, 300)
     single_s = []
     for i in range(m):
         t0 = time.perf_counter()
-        one = fuse_local(f["glove"][i], shape, joints_Sc=f["joints"][i], alpha=f["alpha"][i])
+        one = fuse_local(
+            f["glove"][i], shape, joints_Sc=f["joints"][i], alpha=f["alpha"][i], params=prm
+        )
         single_s.append(time.perf_counter() - t0)
         if not np.allclose(one.angles, out.angles[i], atol=1e-12):
             raise AssertionError(f"frame {i}: batch and single-frame fusion disagree")
