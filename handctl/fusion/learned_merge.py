@@ -9,9 +9,10 @@ Two linear maps, both fitted on *training* subjects only (written by
   depth network's pose-dependent bias, the label prior's pull to the mean pose); an affine map of
   all 21 angles fitted across users against truth removes the common part. It is part of the
   glove path (:class:`RecalibratedGlove`): every glove estimate, in view or not, and the
-  ``glove`` figures of ``handctl eval`` are the recalibrated ones, so the merge below is judged
-  against the better glove. It applies to the glove model kinds it was fitted on
-  (:attr:`LearnedMerge.glove_kinds`, personalised ``side`` models) and to no others.
+  ``local.*.glove`` figures of ``handctl eval`` are the recalibrated ones, so the merge below is
+  judged against the better glove (the eval's ``glove`` section scores the model as it comes).
+  It applies to the glove model kinds it was fitted on (:attr:`LearnedMerge.glove_kinds`,
+  personalised ``side`` models) and to no others.
 * **Merge** ``theta = g' + c`` with ``c = F(g', theta_d, a) M`` (M: 84 × 21) and the features,
   per angle j, ``a_j wrap(theta_d,j - g'_j)``, ``a_j``, ``a_j g'_j`` and ``a_j^2 theta_d,j``:
   every feature is gated by the angle's confidence ``a_j`` (:func:`handctl.fusion.local.angle_alpha`
@@ -22,8 +23,8 @@ Two linear maps, both fitted on *training* subjects only (written by
   (a finger's DIP error follows its PIP's), which a per-angle weight cannot use.
 
 Both are fitted (:func:`fit_glove_recalibration`, then :func:`fit_merge_weights` on the
-recalibrated glove) by least absolute deviations (the evaluation's metric is a mean absolute error),
-smoothed (``sqrt(r^2 + eps^2)``) and ridge-regularised, from the least-squares solution.
+recalibrated glove) by least absolute deviations (the evaluation's metric is a mean absolute
+error), smoothed (``sqrt(r^2 + eps^2)``) and ridge-regularised, from the least-squares solution.
 
 A correction is capped at :data:`MAX_CORRECTION_RAD` per angle: a linear map fitted on training
 users is not trusted far outside what it saw.
@@ -184,7 +185,7 @@ class LearnedMerge:
     def merge(
         self, glove: ArrayLike, depth: ArrayLike, alpha_angle: ArrayLike
     ) -> tuple[FloatArray, FloatArray]:
-        """Merged angles, and the confidence each angle was merged with.
+        """Merged angles, and each angle's effective depth weight.
 
         Parameters
         ----------
