@@ -453,17 +453,7 @@ def _glove_truth_shape(
 
 
 def _fuse(inp: dict[str, Any], params: LocalFusionParams, glove: str = "glove") -> Any:
-    track = inp["track"]
-    return fuse_local_batch(
-        inp[glove],
-        inp["shape"],
-        joints_Sc=track.joints_Sc,
-        alpha=track.alpha,
-        finger_ambiguous=track.finger_ambiguous,
-        hand_ambiguous=track.hand_ambiguous,
-        found=track.found,
-        params=params,
-    )
+    return _fuse_track(inp[glove], inp["shape"], inp["track"], params)
 
 
 def _scores(inp: dict[str, Any], merged: dict[str, np.ndarray]) -> dict[str, Any]:
