@@ -217,7 +217,13 @@ def _local_ratio(metric: str) -> Callable[[Mapping[str, Any]], float | None]:
 
 def _local_detail(metric: str) -> Callable[[Mapping[str, Any]], str]:
     def detail(s: Mapping[str, Any]) -> str:
-        return ", ".join(f"{k} {_rad(_local(s, metric, k))}" for k in ("merged", "depth", "glove"))
+        glove_src = str(_get(s, "calibration_source", "glove_model") or "")
+        # The fusion's glove may be the model recalibrated (handctl.fusion.learned_merge).
+        glove = "glove (recalibrated)" if "recalibrated" in glove_src else "glove"
+        return ", ".join(
+            f"{name} {_rad(_local(s, metric, k))}"
+            for k, name in (("merged", "merged"), ("depth", "depth"), ("glove", glove))
+        )
 
     return detail
 

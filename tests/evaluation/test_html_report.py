@@ -253,6 +253,11 @@ def test_pass_fail_marks(tmp_path: Path) -> None:
     by = {r.figure: r for r in rows}
     assert by["side-tuned / generic joint-angle MAE"].value == pytest.approx(0.5)
     assert by["merged / min(depth, glove) joint-angle MAE"].value == pytest.approx(0.8)
+    assert "glove (recalibrated)" not in by["merged / min(depth, glove) joint-angle MAE"].shown
+    recal = full_metrics()
+    recal["local"]["calibration_source"] = {"glove_model": "side.pt, recalibrated (learned merge)"}
+    shown = {r.figure: r.shown for r in summary_rows(recal)}
+    assert "glove (recalibrated)" in shown["merged / min(depth, glove) joint-angle MAE"]
     manual = by["IMU-only error, manual / auto-calibrated segments (occluded mean)"]
     assert manual.value == pytest.approx(3.0) and manual.status == "pass"
     assert by["fused hand position error, occluded, mean"].shown.startswith("2.50 cm")
