@@ -549,13 +549,15 @@ def demo_accuracy(
 
 
 def _training_inputs(folders: list[Path], cache: bool) -> list[dict[str, Any]]:
-    inputs = [demo_inputs(folder, cache) for folder in folders]
-    for folder, inp in zip(folders, inputs, strict=True):
+    inputs = []
+    for folder in folders:
+        inp = demo_inputs(folder, cache)
         if not inp["subject"].startswith(TRAINING_PREFIX):
             raise SystemExit(
                 f"{folder}: subject {inp['subject']!r} is not a training subject "
                 f"({TRAINING_PREFIX}NNNN); its truth may not be used for fitting"
             )
+        inputs.append(inp)
     return inputs
 
 
