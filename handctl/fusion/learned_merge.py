@@ -206,10 +206,10 @@ class LearnedMerge:
         """
         g = check_shape(glove, (N_ANGLES,), "glove")
         a = np.asarray(alpha_angle, dtype=np.float64)
-        features = merge_features(g, depth, a)
-        corr = features @ self.merge_weights
+        corr = merge_features(g, depth, a) @ self.merge_weights
         corr = np.where(a > 0, np.clip(corr, -MAX_CORRECTION_RAD, MAX_CORRECTION_RAD), 0.0)
-        diff = np.where(a > 0, features[:, :N_ANGLES] / np.where(a > 0, a, 1.0), 0.0)
+        # Checked above: depth is finite wherever a > 0.
+        diff = np.where(a > 0, _wrap(np.where(a > 0, _angles(depth, "depth"), g) - g), 0.0)
         with np.errstate(divide="ignore", invalid="ignore"):
             w = np.where(np.abs(diff) > 1e-6, corr / diff, 0.0)
         return g + corr, np.clip(w, 0.0, 1.0)
