@@ -70,6 +70,7 @@ from handctl.body.hand import (
 )
 from handctl.fusion.error_model import AngleErrorModel, fit_error_model, load_error_model
 from handctl.fusion.learned_merge import (
+    N_CHAIN_FEATURES,
     LearnedMerge,
     fit_glove_recalibration,
     fit_merge_weights,
@@ -581,9 +582,9 @@ def fit_learned_from_demos(folders: list[Path], out: Path, cache: bool) -> dict[
         np.concatenate([inp["truth"] for inp in inputs]),
     )
     # The merge is fitted on what the engine gives it: the recalibrated glove, the depth angles
-    # on the bases merged with it, and the per-angle α it passes on (depth_alpha).
-    stage = LearnedMerge(A, np.zeros((4 * N_ANGLES, N_ANGLES)))
-    glove, depth, truth, alpha = [], [], [], []
+    # on the bases merged with it, the per-angle α and the chain offsets it passes on.
+    stage = LearnedMerge(A, np.zeros((4 * N_ANGLES + N_CHAIN_FEATURES, N_ANGLES)))
+    glove, depth, truth, alpha, chain = [], [], [], [], []
     for inp in inputs:
         inp["glove"] = stage.recalibrate_glove(inp["glove_raw"])
         fused = _fuse(inp, LocalFusionParams(error_model=stage))
@@ -592,8 +593,9 @@ def fit_learned_from_demos(folders: list[Path], out: Path, cache: bool) -> dict[
         depth.append(fused.depth_angles[m])
         truth.append(inp["truth"][m])
         alpha.append(fused.depth_alpha[m])
+        chain.append(fused.chain_disagreement[m])
     M = fit_merge_weights(
-        np.concatenate(glove), np.concatenate(depth), np.concatenate(truth), np.concatenate(alpha)
+        *(np.concatenate(x) for x in (glove, depth, truth, alpha, chain)),
     )
     prov = _fit_provenance(
         inputs,

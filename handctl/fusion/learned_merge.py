@@ -13,14 +13,22 @@ Two linear maps, both fitted on *training* subjects only (written by
   judged against the better glove (the eval's ``glove`` section scores the model as it comes).
   It applies to the glove model kinds it was fitted on (:attr:`LearnedMerge.glove_kinds`,
   personalised ``side`` models) and to no others.
-* **Merge** ``theta = g' + c`` with ``c = F(g', theta_d, a) M`` (M: 84 × 21) and the features,
-  per angle j, ``a_j wrap(theta_d,j - g'_j)``, ``a_j``, ``a_j g'_j`` and ``a_j^2 theta_d,j``:
-  every feature is gated by the angle's confidence ``a_j`` (:func:`handctl.fusion.local.angle_alpha`
-  of the joints it depends on), so a joint without confidence, and every angle of an ambiguous
-  finger (whose α the local fusion sets to 0), contributes nothing; an angle whose own
-  confidence is 0 keeps the glove's value (the paper's α = 0 limit). Each angle's correction may
-  use the whole hand's disagreement: the errors of the depth angles are correlated across joints
-  (a finger's DIP error follows its PIP's), which a per-angle weight cannot use.
+* **Merge** ``theta = g' + c`` with ``c = F M`` (M: 129 × 21) and the features ``F``:
+
+  - per angle j, ``a_j wrap(theta_d,j - g'_j)``, ``a_j``, ``a_j g'_j`` and ``a_j^2 theta_d,j``,
+    gated by the angle's confidence ``a_j`` (:func:`handctl.fusion.local.angle_alpha` of the
+    joints it depends on; :func:`merge_features`);
+  - per finger and chain joint k (j1, j2, tip), where the depth joint lies against the glove's
+    relative to the finger's base, in the merged hand frame, gated by the smaller α of the joint
+    and the base (:func:`chain_disagreement`). Angles measured on noisy joints lose what the
+    positions still say: a short distal bone turns millimetres of depth noise into large angle
+    errors, while the tip's offset keeps its size.
+
+  A joint without confidence, and every joint of an ambiguous finger (whose α the local fusion
+  sets to 0), contributes nothing; an angle whose own confidence is 0 keeps the glove's value (the
+  paper's α = 0 limit). Each angle's correction may use the whole hand's disagreement: the depth
+  errors are correlated across joints (a finger's DIP error follows its PIP's), which a per-angle
+  weight cannot use.
 
 Both are fitted (:func:`fit_glove_recalibration`, then :func:`fit_merge_weights` on the
 recalibrated glove) by least absolute deviations (the evaluation's metric is a mean absolute
@@ -43,7 +51,7 @@ from typing import Any, Literal
 import numpy as np
 from numpy.typing import ArrayLike
 
-from handctl.body.hand import N_ANGLES
+from handctl.body.hand import FINGER_CHAINS, N_ANGLES, N_JOINTS
 from handctl.errors import ConfigError, ShapeError
 from handctl.geometry.checks import FloatArray, check_shape
 
@@ -52,16 +60,21 @@ __all__ = [
     "MAX_CORRECTION_RAD",
     "LearnedMerge",
     "RecalibratedGlove",
+    "chain_disagreement",
     "fit_glove_recalibration",
     "fit_merge_weights",
     "load_learned_merge",
     "merge_features",
 ]
 
-LEARNED_MERGE_FORMAT = "handctl learned_merge v1"
+LEARNED_MERGE_FORMAT = "handctl learned_merge v2"
 MAX_CORRECTION_RAD = 0.5
+N_CHAIN_FEATURES = 3 * FINGER_CHAINS.shape[0] * 3
+"""Width of :func:`chain_disagreement`: 3 joints past the base, 5 fingers, 3 coordinates."""
+_CHAIN_UNIT_M = 0.1
+"""Chain offsets enter the merge in decimetres, near the angles' scale (fitting is unscaled)."""
 _N_GLOVE_FEATURES = N_ANGLES + 1
-_N_MERGE_FEATURES = 4 * N_ANGLES
+_N_MERGE_FEATURES = 4 * N_ANGLES + N_CHAIN_FEATURES
 _SHIPPED = "learned_merge.json"
 _EPS_RAD = 0.01
 
@@ -120,6 +133,60 @@ def merge_features(glove: ArrayLike, depth: ArrayLike, alpha_angle: ArrayLike) -
     return np.concatenate([a * _wrap(d - g), a, a * g, a * a * d], axis=1)
 
 
+def chain_disagreement(
+    depth_H: ArrayLike, glove_H: ArrayLike, alpha_joint: ArrayLike
+) -> FloatArray:
+    """Where each depth finger joint lies against the glove's, relative to its finger's base.
+
+    Per finger (thumb first) and chain joint k (j1, j2, tip):
+    ``min(α_k, α_base) * ((d_k - d_base) - (g_k - g_base))`` in decimetres.
+
+    Parameters
+    ----------
+    depth_H : array_like, shape (N, 23, 3), m
+        Depth joints in the merged hand frame H; non-finite joints count only where their α is 0.
+    glove_H : array_like, shape (N, 23, 3), m
+        The recalibrated glove's joints (forward kinematics) in H, finite.
+    alpha_joint : array_like, shape (N, 23)
+        Per-joint confidence in [0, 1] as the merge uses it (0 on ambiguous fingers).
+
+    Returns
+    -------
+    ndarray, shape (N, 45)
+        Finger-major, then joint, then x, y, z; zero wherever the joint or its base has α = 0.
+    """
+    d = np.asarray(depth_H, dtype=np.float64)
+    g = np.asarray(glove_H, dtype=np.float64)
+    a = np.asarray(alpha_joint, dtype=np.float64)
+    n = d.shape[0] if d.ndim == 3 else -1
+    if d.shape != (n, N_JOINTS, 3) or g.shape != d.shape or a.shape != (n, N_JOINTS):
+        raise ShapeError(
+            f"depth_H and glove_H must have shape (N, {N_JOINTS}, 3) and alpha_joint (N, "
+            f"{N_JOINTS}), got {d.shape}, {g.shape}, {a.shape}"
+        )
+    if np.any((a < 0.0) | (a > 1.0)):
+        raise ShapeError("alpha_joint must lie in [0, 1]")
+    if not np.isfinite(g).all():
+        raise ShapeError("glove joints must be finite")
+    if not np.isfinite(d[a > 0]).all():
+        raise ShapeError("depth joints must be finite where their confidence is above 0")
+    base, chain = FINGER_CHAINS[:, :1], FINGER_CHAINS[:, 1:]
+    gate = np.minimum(a[:, chain], a[:, base])[..., None]  # (N, 5, 3, 1)
+    d = np.where(a[..., None] > 0, d, 0.0)
+    off = (d[:, chain] - d[:, base]) - (g[:, chain] - g[:, base])
+    return np.where(gate > 0, gate * off / _CHAIN_UNIT_M, 0.0).reshape(n, N_CHAIN_FEATURES)
+
+
+def _features(g: ArrayLike, d: ArrayLike, a: ArrayLike, chain: ArrayLike) -> FloatArray:
+    angle = merge_features(g, d, a)
+    c = np.asarray(chain, dtype=np.float64)
+    if c.shape != (angle.shape[0], N_CHAIN_FEATURES) or not np.isfinite(c).all():
+        raise ShapeError(
+            f"chain must be finite with shape ({angle.shape[0]}, {N_CHAIN_FEATURES}), got {c.shape}"
+        )
+    return np.concatenate([angle, c], axis=1)
+
+
 @dataclass(frozen=True, eq=False)
 class LearnedMerge:
     """The fitted glove recalibration and merge (module docstring).
@@ -128,8 +195,9 @@ class LearnedMerge:
     ----------
     glove_weights : ndarray, shape (22, 21)
         ``A``: correction of the glove angles from ``[g, 1]``, rad per rad (last row rad).
-    merge_weights : ndarray, shape (84, 21)
-        ``M``: correction of the recalibrated glove angles from :func:`merge_features`.
+    merge_weights : ndarray, shape (129, 21)
+        ``M``: correction of the recalibrated glove angles from :func:`merge_features` and
+        :func:`chain_disagreement`, side by side.
     glove_kinds : tuple of str
         Glove model kinds (``GloveModel.kind``) the recalibration was fitted on and applies to.
     alpha_reduction : {"min", "mean", "product"}
@@ -183,7 +251,7 @@ class LearnedMerge:
         return out.reshape(g.shape)
 
     def merge(
-        self, glove: ArrayLike, depth: ArrayLike, alpha_angle: ArrayLike
+        self, glove: ArrayLike, depth: ArrayLike, alpha_angle: ArrayLike, chain: ArrayLike
     ) -> tuple[FloatArray, FloatArray]:
         """Merged angles, and each angle's effective depth weight.
 
@@ -195,6 +263,8 @@ class LearnedMerge:
             Depth angles.
         alpha_angle : array_like, shape (N, 21)
             Per-angle confidence in [0, 1].
+        chain : array_like, shape (N, 45)
+            :func:`chain_disagreement` of the same frames.
 
         Returns
         -------
@@ -206,7 +276,7 @@ class LearnedMerge:
         """
         g = check_shape(glove, (N_ANGLES,), "glove")
         a = np.asarray(alpha_angle, dtype=np.float64)
-        corr = merge_features(g, depth, a) @ self.merge_weights
+        corr = _features(g, depth, a, chain) @ self.merge_weights
         corr = np.where(a > 0, np.clip(corr, -MAX_CORRECTION_RAD, MAX_CORRECTION_RAD), 0.0)
         # Checked above: depth is finite wherever a > 0.
         diff = np.where(a > 0, _wrap(np.where(a > 0, _angles(depth, "depth"), g) - g), 0.0)
@@ -365,9 +435,10 @@ def fit_merge_weights(
     depth: ArrayLike,
     truth: ArrayLike,
     alpha_angle: ArrayLike,
+    chain: ArrayLike,
     ridge: float = 1.0,
 ) -> FloatArray:
-    """The merge ``M`` (84, 21) from training subjects' merged frames.
+    """The merge ``M`` (129, 21) from training subjects' merged frames.
 
     Parameters
     ----------
@@ -378,12 +449,14 @@ def fit_merge_weights(
     truth : array_like, shape (N, 21), rad
     alpha_angle : array_like, shape (N, 21)
         Per-angle confidence as the local fusion gives it to the merge.
+    chain : array_like, shape (N, 45)
+        :func:`chain_disagreement` as the local fusion gives it to the merge.
     ridge : float
         Ridge weight, > 0.
 
     Returns
     -------
-    ndarray, shape (84, 21)
+    ndarray, shape (129, 21)
 
     Raises
     ------
@@ -398,7 +471,7 @@ def fit_merge_weights(
         raise ShapeError(f"ridge must be > 0, got {ridge}")
     if not np.isfinite(t).all():
         raise ShapeError("truth must be finite")
-    X = merge_features(g, depth, alpha_angle)
+    X = _features(g, depth, alpha_angle, chain)
     if X.shape[0] <= 2 * _N_MERGE_FEATURES:
         raise ShapeError(f"{X.shape[0]} frames; the merge needs more")
     return _lad(X, t - g, ridge)

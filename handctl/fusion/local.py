@@ -37,7 +37,9 @@ finger and hand ambiguity of Sec. 4.1), the glove pose (21 angles) and the subje
    depth angle fully even where it is worse than the glove's. With
    ``LocalFusionParams(error_model=LearnedMerge)`` (:mod:`handctl.fusion.learned_merge`, the
    engine's default) each angle is the glove's plus a linear correction from the whole hand's
-   confidence-gated disagreement, fitted on training subjects; 0 at α = 0 as well.
+   confidence-gated disagreement (the angles', and the depth finger joints' offsets against the
+   glove's relative to their bases, measured in the merged hand frame), fitted on training
+   subjects; 0 at α = 0 as well.
 5. **Ambiguity.** An ambiguous finger takes the glove angles and the aligned glove base (α = 0 on
    all its joints); an ambiguous hand, a frame without a depth pose, or one with fewer than three
    usable alignment nodes takes the glove pose whole, placed at the fallback pose if one is given
@@ -84,7 +86,7 @@ from handctl.body.hand import (
 )
 from handctl.errors import ShapeError
 from handctl.fusion.error_model import AngleErrorModel
-from handctl.fusion.learned_merge import LearnedMerge
+from handctl.fusion.learned_merge import N_CHAIN_FEATURES, LearnedMerge, chain_disagreement
 from handctl.geometry.alignment import kabsch
 from handctl.geometry.checks import FloatArray, check_rotation_matrix, check_shape
 from handctl.perception.confidence import (
@@ -254,6 +256,10 @@ class LocalFusionBatch:
     depth_alpha : ndarray, shape (N, 21)
         Each depth angle's confidence as the merge was given it (:func:`angle_alpha` of its
         joints after the ambiguity rules; 0 in ``"glove_only"`` frames).
+    chain_disagreement : ndarray, shape (N, 45)
+        The depth finger chains against the glove's as the learned merge was given them
+        (:func:`~handctl.fusion.learned_merge.chain_disagreement`); 0 in ``"glove_only"``
+        frames and with any other merge.
     """
 
     angles: FloatArray
@@ -266,6 +272,7 @@ class LocalFusionBatch:
     placed: NDArray[np.bool_]
     depth_angles: FloatArray
     depth_alpha: FloatArray
+    chain_disagreement: FloatArray
 
     def __len__(self) -> int:
         return int(self.angles.shape[0])
@@ -462,6 +469,7 @@ def fuse_local_batch(
     alpha_used = np.zeros((n, N_ANGLES))
     depth_angles = np.full((n, N_ANGLES), np.nan)
     depth_alpha = np.zeros((n, N_ANGLES))
+    chain = np.zeros((n, N_CHAIN_FEATURES))
     R_out = R_fb.copy()
     p_out = p_fb.copy()
     joints_out = fk_H @ np.swapaxes(R_fb, -1, -2) + p_fb[:, None, :]
@@ -505,6 +513,11 @@ def fuse_local_batch(
             a_ang = angle_alpha(a_m, prm.angle_alpha)
             w_ang = a_ang
             th = g[idx] + w_ang * _wrap(th_d - g[idx])
+        elif isinstance(em, LearnedMerge):
+            a_ang = angle_alpha(a_m, em.alpha_reduction)
+            d_H = (d_ik - p_m[:, None, :]) @ R_m
+            chain[idx] = chain_disagreement(d_H, fk_m, a_m)
+            th, w_ang = em.merge(g[idx], th_d, a_ang, chain[idx])
         else:
             a_ang = angle_alpha(a_m, em.alpha_reduction)
             th, w_ang = em.merge(g[idx], th_d, a_ang)
@@ -531,6 +544,7 @@ def fuse_local_batch(
         placed=placed,
         depth_angles=depth_angles,
         depth_alpha=depth_alpha,
+        chain_disagreement=chain,
     )
 
 

@@ -10,19 +10,26 @@ import numpy as np
 import pytest
 
 from handctl.body.hand import (
+    FINGER_CHAINS,
     N_ANGLES,
+    N_JOINTS,
+    HandShape,
+    default_hand_shape,
+    forward_kinematics,
 )
 from handctl.errors import ConfigError, ShapeError
 from handctl.fusion.learned_merge import (
     MAX_CORRECTION_RAD,
+    N_CHAIN_FEATURES,
     LearnedMerge,
     RecalibratedGlove,
+    chain_disagreement,
     fit_glove_recalibration,
     fit_merge_weights,
     load_learned_merge,
     merge_features,
 )
-from handctl.fusion.local import LocalFusionParams
+from handctl.fusion.local import LocalFusionParams, fuse_local_batch
 from handctl.fusion.setup import build_live_setup
 
 NO_FINGER = np.zeros(5, dtype=bool)
@@ -46,13 +53,30 @@ def _constructed(seed: int, n: int) -> dict[str, np.ndarray]:
     return {"truth": truth, "glove": glove, "depth": depth, "alpha": alpha}
 
 
-def _fitted(seed: int = 0) -> LearnedMerge:
+ZERO_MERGE = np.zeros((4 * N_ANGLES + N_CHAIN_FEATURES, N_ANGLES))
+
+
+def _no_chain(n: int) -> np.ndarray:
+    return np.zeros((n, N_CHAIN_FEATURES))
+
+
+def _fitted(seed: int = 0, chain: bool = False) -> LearnedMerge:
+    """Fitted on constructed data; with ``chain`` the chain block carries the recalibrated
+    glove's remaining error (as a finger's tip offset does), else it is zero."""
     d = _constructed(seed, 4_000)
     A = fit_glove_recalibration(d["glove"], d["truth"])
-    stage = LearnedMerge(A, np.zeros((4 * N_ANGLES, N_ANGLES)))
+    stage = LearnedMerge(A, ZERO_MERGE)
     g = stage.recalibrate_glove(d["glove"])
-    M = fit_merge_weights(g, d["depth"], d["truth"], d["alpha"])
+    c = _chain_like(g, d["truth"], seed) if chain else _no_chain(len(g))
+    M = fit_merge_weights(g, d["depth"], d["truth"], d["alpha"], c)
     return LearnedMerge(A, M, provenance={"subjects": ["constructed"]})
+
+
+def _chain_like(g: np.ndarray, truth: np.ndarray, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(100 + seed)
+    c = rng.normal(0.0, 0.01, (len(g), N_CHAIN_FEATURES))
+    c[:, :N_ANGLES] += 0.3 * (truth - g)
+    return c
 
 
 def test_fit_removes_the_common_glove_error_and_the_merge_beats_the_recalibrated_glove() -> None:
@@ -64,15 +88,81 @@ def test_fit_removes_the_common_glove_error_and_the_merge_beats_the_recalibrated
     # Gain and offset are gone; what is left is the noise (0.05 rad std, scaled by 1 / 0.7).
     assert rec < 0.5 * raw
     assert rec == pytest.approx(0.05 * np.sqrt(2 / np.pi) / 0.7, rel=0.1)
-    merged, weight = model.merge(g, test["depth"], test["alpha"])
+    merged, weight = model.merge(g, test["depth"], test["alpha"], _no_chain(len(g)))
     assert np.abs(merged - test["truth"]).mean() < 0.85 * rec
     assert ((weight >= 0.0) & (weight <= 1.0)).all() and 0.05 < weight.mean() < 0.95
+
+
+def test_the_merge_uses_what_the_chain_offsets_carry() -> None:
+    angles_only, with_chain = _fitted(0), _fitted(0, chain=True)
+    test = _constructed(1, 3_000)
+    g = with_chain.recalibrate_glove(test["glove"])
+    plain, _ = angles_only.merge(g, test["depth"], test["alpha"], _no_chain(len(g)))
+    chained, _ = with_chain.merge(g, test["depth"], test["alpha"], _chain_like(g, test["truth"], 1))
+    err = np.abs(chained - test["truth"]).mean()
+    assert err < 0.7 * np.abs(plain - test["truth"]).mean()
+    with pytest.raises(ShapeError, match="chain"):
+        with_chain.merge(g, test["depth"], test["alpha"], _no_chain(len(g) - 1))
+
+
+def _hand(n: int) -> tuple[HandShape, np.ndarray]:
+    shape = default_hand_shape()
+    angles = np.tile(np.linspace(0.0, 0.6, N_ANGLES), (n, 1))
+    return shape, forward_kinematics(angles, shape)
+
+
+def test_chain_disagreement_is_the_gated_offset_against_the_base() -> None:
+    _, glove_H = _hand(3)
+    depth_H = glove_H.copy()
+    tip = FINGER_CHAINS[2, 3]  # the middle fingertip
+    depth_H[:, tip, 0] += 0.01
+    depth_H[:, FINGER_CHAINS[4]] += 0.02  # the whole pinky moved: no offset against its base
+    alpha = np.ones((3, N_JOINTS))
+    alpha[1, tip] = 0.5
+    alpha[2, FINGER_CHAINS[2, 0]] = 0.0  # the middle base without confidence
+    depth_H[2, FINGER_CHAINS[2, 0]] = np.nan  # ... may be missing
+    c = chain_disagreement(depth_H, glove_H, alpha).reshape(3, 5, 3, 3)
+    want = np.zeros((3, 5, 3, 3))
+    want[0, 2, 2, 0] = 0.1  # decimetres
+    want[1, 2, 2, 0] = 0.05
+    np.testing.assert_allclose(c, want, atol=1e-12)
+    depth_H[0, tip] = np.nan
+    with pytest.raises(ShapeError, match="finite where"):
+        chain_disagreement(depth_H, glove_H, alpha)
+    with pytest.raises(ShapeError, match="shape"):
+        chain_disagreement(glove_H[:2], glove_H, alpha)
+    with pytest.raises(ShapeError, match=r"\[0, 1\]"):
+        chain_disagreement(glove_H, glove_H, alpha * 2.0)
+
+
+def test_local_fusion_hands_the_merge_the_chain_offsets_in_the_hand_frame() -> None:
+    shape, glove_H = _hand(2)
+    angles = np.tile(np.linspace(0.0, 0.6, N_ANGLES), (2, 1))
+    rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+    joints_Sc = glove_H @ rot.T + np.array([0.1, 0.0, 0.4])
+    tip = FINGER_CHAINS[1, 3]
+    joints_Sc[1, tip] += rot @ np.array([0.0, 0.0, 0.01])  # 1 cm along H's z in frame 1
+    fused = fuse_local_batch(
+        angles,
+        shape,
+        joints_Sc=joints_Sc,
+        alpha=np.ones((2, N_JOINTS)),
+        finger_ambiguous=np.zeros((2, 5), dtype=bool),
+        hand_ambiguous=np.zeros(2, dtype=bool),
+        params=LocalFusionParams(
+            error_model=LearnedMerge(np.zeros((N_ANGLES + 1, N_ANGLES)), ZERO_MERGE)
+        ),
+    )
+    c = fused.chain_disagreement.reshape(2, 5, 3, 3)
+    want = np.zeros((2, 5, 3, 3))
+    want[1, 1, 2, 2] = 0.1
+    np.testing.assert_allclose(c, want, atol=1e-9)
 
 
 def test_recalibration_keeps_non_finite_rows_and_caps_the_correction() -> None:
     A = np.zeros((N_ANGLES + 1, N_ANGLES))
     A[-1] = 2.0  # a 2 rad offset: capped
-    model = LearnedMerge(A, np.zeros((4 * N_ANGLES, N_ANGLES)))
+    model = LearnedMerge(A, ZERO_MERGE)
     g = np.zeros((3, N_ANGLES))
     g[1, 4] = np.nan
     out = model.recalibrate_glove(g)
