@@ -48,6 +48,12 @@ def eval_session(
         help="Fusion on a multi-core CPU: depth poses computed ahead in a worker process "
         "(same results, faster).",
     ),
+    merge: str = typer.Option(
+        "learned",
+        "--merge",
+        help="Local merge: learned, error-model, alpha (the paper's Eq. 8) or a learned-merge "
+        ".json.",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
     """Replay a session through perception and the fusion engine and report metrics."""
@@ -66,6 +72,7 @@ def eval_session(
         glove_model=None if glove_model is None else str(glove_model),
         write_fused=fused,
         depth_ahead=depth_ahead,
+        merge=merge,
     )
     job = prepare_eval(config)  # bad input fails here, before the progress bar
     with progress_bar(" + ".join(job.sections), enabled=not quiet) as update:

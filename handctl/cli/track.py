@@ -41,6 +41,12 @@ def track(
     overrides: list[str] = typer.Option(
         [], "--set", help="Override a rig setting, e.g. --set sim.scenario=free."
     ),
+    merge: str = typer.Option(
+        "learned",
+        "--merge",
+        help="Local merge: learned, error-model, alpha (the paper's Eq. 8) or a learned-merge "
+        ".json.",
+    ),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No live status line."),
 ) -> None:
     """Track the hand live and stream inputs and fused estimates to Foxglove."""
@@ -66,6 +72,7 @@ def track(
     if is_sim and rig_cfg.recorder.duration_s <= 0:
         raise ConfigError("a simulated rig needs --duration > 0")
 
+    options = TrackerOptions(reorder_window_s=window_ms * 1e-3, merge=merge)
     profile = None
     if subject is not None:
         from handctl.calibration.profile import CalibrationProfile
@@ -95,7 +102,7 @@ def track(
         overwrite=force,
         publisher=server,
         device=device,
-        options=TrackerOptions(reorder_window_s=window_ms * 1e-3),
+        options=options,
         log=log,
         on_status=None if quiet else (lambda status: console.print(status.line())),
     )

@@ -220,9 +220,11 @@ def _local_detail(metric: str) -> Callable[[Mapping[str, Any]], str]:
         glove_src = str(_get(s, "calibration_source", "glove_model") or "")
         # The fusion's glove may be the model recalibrated (handctl.fusion.learned_merge).
         glove = "glove (recalibrated)" if "recalibrated" in glove_src else "glove"
+        merge = _get(s, "merge")
+        merged = "merged" if merge is None else f"merged ({merge} merge)"
         return ", ".join(
             f"{name} {_rad(_local(s, metric, k))}"
-            for k, name in (("merged", "merged"), ("depth", "depth"), ("glove", glove))
+            for k, name in (("merged", merged), ("depth", "depth"), ("glove", glove))
         )
 
     return detail

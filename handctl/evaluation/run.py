@@ -88,6 +88,12 @@ class EvalConfig:
         "process (same results)",
     )
     write_fused: bool = doc_field(True, "write fused.mcap (input streams plus /fusion/*)")
+    merge: str = doc_field(
+        "learned",
+        "local merge of depth and glove: learned (fitted on simulated training subjects, glove "
+        "recalibration included), error-model, alpha (the paper's Eq. 8 rule) or a learned-merge "
+        ".json",
+    )
 
     def __post_init__(self) -> None:
         if not _DEVICE.fullmatch(self.device):
@@ -215,13 +221,16 @@ def prepare_eval(config: EvalConfig, *, estimator: PoseEstimator | None = None) 
     Raises
     ------
     HandctlError
-        Not a session, no depth frames, an unwritable report folder, weights that do not load.
+        Not a session, no depth frames, an unwritable report folder, weights that do not load,
+        a ``merge`` that :func:`~handctl.fusion.local.local_params_for` does not know.
     """
     from handctl.evaluation.replay import check_depth_session
     from handctl.evaluation.report import prepare_out_dir
+    from handctl.fusion.local import local_params_for
 
     session = Path(config.session)
     check_depth_session(session)
+    local_params_for(config.merge)  # a bad --merge fails before any work
     out = prepare_out_dir(config.out)
     if estimator is None:
         if config.device.startswith("cuda"):
@@ -344,6 +353,7 @@ def _fusion(
     """The engine over the whole take: ``local``, ``global`` and ``timing``; ``fused.mcap``."""
     from handctl.evaluation.fusion import FUSED_FILE, fusion_sections, replay_fusion
     from handctl.fusion.engine import FusionParams
+    from handctl.fusion.local import local_params_for
     from handctl.fusion.setup import build_setup
 
     config = job.config
@@ -363,7 +373,9 @@ def _fusion(
             depth_estimator=estimator,
             glove_model_path=config.glove_model,
             device="cuda" if config.device.startswith("cuda") else "cpu",
-            params=FusionParams(depth_batch=config.depth_batch),
+            params=FusionParams(
+                depth_batch=config.depth_batch, local=local_params_for(config.merge)
+            ),
         )
         fused = job.out / FUSED_FILE if config.write_fused else None
         with _leave_a_core(on_cpu and config.depth_batch > 1):
@@ -372,6 +384,7 @@ def _fusion(
         job.session, replay, setup, sources.as_dict(), job.out / "plots", job.out
     )
     result["timing"]["device"] = config.device
+    result["local"]["merge"] = config.merge
     return result
 
 

@@ -75,7 +75,7 @@ from handctl.fusion.global_ekf import (
     ImuReading,
     ImuReadings,
 )
-from handctl.fusion.local import LocalFusionParams, fuse_local
+from handctl.fusion.local import LocalFusionParams, fuse_local, local_params_for
 from handctl.geometry import matrix_from_quaternion
 from handctl.geometry.camera import CameraIntrinsics
 from handctl.geometry.checks import FloatArray
@@ -135,9 +135,7 @@ class StreamLatencies:
 
 
 def _default_local_params() -> LocalFusionParams:
-    from handctl.fusion.learned_merge import load_learned_merge
-
-    return LocalFusionParams(error_model=load_learned_merge())
+    return local_params_for("learned")
 
 
 @dataclass(frozen=True)

@@ -84,9 +84,14 @@ from handctl.body.hand import (
     hand_frame_from_joints,
     inverse_kinematics,
 )
-from handctl.errors import ShapeError
-from handctl.fusion.error_model import AngleErrorModel
-from handctl.fusion.learned_merge import N_CHAIN_FEATURES, LearnedMerge, chain_disagreement
+from handctl.errors import ConfigError, ShapeError
+from handctl.fusion.error_model import AngleErrorModel, load_error_model
+from handctl.fusion.learned_merge import (
+    N_CHAIN_FEATURES,
+    LearnedMerge,
+    chain_disagreement,
+    load_learned_merge,
+)
 from handctl.geometry.alignment import kabsch
 from handctl.geometry.checks import FloatArray, check_rotation_matrix, check_shape
 from handctl.perception.confidence import (
@@ -100,6 +105,7 @@ from handctl.perception.confidence import (
 __all__ = [
     "ANGLE_DEPENDENCIES",
     "HAND_MODES",
+    "MERGES",
     "SOURCES",
     "LocalFusionBatch",
     "LocalFusionParams",
@@ -108,6 +114,7 @@ __all__ = [
     "angle_alpha",
     "fuse_local",
     "fuse_local_batch",
+    "local_params_for",
 ]
 
 SOURCES: tuple[str, ...] = ("merged", "glove", "depth")
@@ -289,6 +296,40 @@ class LocalFusionBatch:
             hand_mode=str(self.hand_mode[i]),
             placed=bool(self.placed[i]),
         )
+
+
+MERGES: tuple[str, ...] = ("learned", "error-model", "alpha")
+"""Names :func:`local_params_for` knows (besides the path of a learned-merge file)."""
+
+
+def local_params_for(merge: str) -> LocalFusionParams:
+    """The local fusion settings for a merge named on the command line or in a config.
+
+    Parameters
+    ----------
+    merge : str
+        ``"learned"`` (the engine's default: the shipped :class:`LearnedMerge`, glove
+        recalibration included), ``"error-model"`` (the shipped per-angle
+        :class:`~handctl.fusion.error_model.AngleErrorModel`), ``"alpha"`` (the paper's Eq. 8
+        rule, nothing fitted) or the path of a learned-merge ``.json`` (e.g. one fitted on your
+        own rig's takes with ``benchmarks/bench_local_fusion.py --fit``).
+
+    Raises
+    ------
+    ConfigError
+        Another name, or a file that cannot be read as a learned merge.
+    """
+    if merge == "learned":
+        return LocalFusionParams(error_model=load_learned_merge())
+    if merge == "error-model":
+        return LocalFusionParams(error_model=load_error_model())
+    if merge == "alpha":
+        return LocalFusionParams()
+    if merge.endswith(".json"):
+        return LocalFusionParams(error_model=load_learned_merge(merge))
+    raise ConfigError(
+        f"merge must be one of {', '.join(MERGES)} or a learned-merge .json file, got {merge!r}"
+    )
 
 
 def angle_alpha(alpha: ArrayLike, how: Literal["min", "mean", "product"] = "min") -> FloatArray:

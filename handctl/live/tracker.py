@@ -104,6 +104,9 @@ class TrackerOptions:
         Seconds between status updates.
     keep_estimates : bool
         Keep every estimate in the report (tests, benchmarks).
+    merge : str
+        The local merge (:func:`~handctl.fusion.local.local_params_for`): ``learned``,
+        ``error-model``, ``alpha`` or a learned-merge ``.json``.
     """
 
     reorder_window_s: float = 0.05
@@ -112,8 +115,12 @@ class TrackerOptions:
     torch_threads: int | None = 1
     status_interval_s: float = 1.0
     keep_estimates: bool = False
+    merge: str = "learned"
 
     def __post_init__(self) -> None:
+        from handctl.fusion.local import local_params_for
+
+        local_params_for(self.merge)  # a bad name or file fails before any device starts
         if not 0 <= self.reorder_window_s < 1:
             raise ConfigError(f"reorder_window_s must be in [0, 1) s, got {self.reorder_window_s}")
         if self.queue_size < 1:
@@ -563,6 +570,7 @@ class LiveTracker:
     def _on_metadata(self, records: dict[str, dict[str, Any]]) -> None:
         """Recorder callback before the devices start: build the engine, start fusion."""
         from handctl.fusion.engine import FusionEngine, FusionParams
+        from handctl.fusion.local import local_params_for
         from handctl.fusion.setup import build_live_setup
 
         sensor_records = {k: v for k, v in records.items() if k != TRUTH_RECORD}
@@ -575,7 +583,10 @@ class LiveTracker:
                 glove_model_path=self.glove_model_path,
                 device="cuda" if self.device.startswith("cuda") else "cpu",
                 params=FusionParams(
-                    reorder_window_s=self.options.reorder_window_s, depth_batch=1, glove_batch=1
+                    reorder_window_s=self.options.reorder_window_s,
+                    depth_batch=1,
+                    glove_batch=1,
+                    local=local_params_for(self.options.merge),
                 ),
             )
         except HandctlError as exc:

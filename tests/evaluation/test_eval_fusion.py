@@ -134,6 +134,7 @@ def test_eval_fusion_with_and_without_truth(take: Path, stand_ins: None, tmp_pat
     assert "perception" not in m and m["meta"]["sections_run"] == ["fusion"]
     loc, glo, tim = m["local"], m["global"], m["timing"]
     assert loc["truth"] == "present" and glo["truth"] == "present"
+    assert loc["merge"] == "learned"
     # No profile: the rig's defaults, and the report says which.
     src = loc["calibration_source"]
     assert src["segments"] == "population prior (height)" and src["camera_imu"] == "nominal"
@@ -207,3 +208,8 @@ def test_eval_fusion_without_imus_is_a_clear_error(
     assert "unknown section" in _one_error_line(capsys)
     assert main(["eval", str(take), "--out", str(out), "--sections", "calibration"]) != 0
     assert "needs --subject" in _one_error_line(capsys)
+    assert main(["eval", str(take), "--out", str(out), "--merge", "median"]) != 0
+    assert "merge must be one of" in _one_error_line(capsys)
+    missing = tmp_path / "mine.json"
+    assert main(["eval", str(take), "--out", str(out), "--merge", str(missing)]) != 0
+    assert "cannot read the learned merge" in _one_error_line(capsys)

@@ -258,6 +258,9 @@ def test_pass_fail_marks(tmp_path: Path) -> None:
     recal["local"]["calibration_source"] = {"glove_model": "side.pt, recalibrated (learned merge)"}
     shown = {r.figure: r.shown for r in summary_rows(recal)}
     assert "glove (recalibrated)" in shown["merged / min(depth, glove) joint-angle MAE"]
+    recal["local"]["merge"] = "alpha"
+    shown = {r.figure: r.shown for r in summary_rows(recal)}
+    assert "merged (alpha merge)" in shown["merged / min(depth, glove) joint-angle MAE"]
     manual = by["IMU-only error, manual / auto-calibrated segments (occluded mean)"]
     assert manual.value == pytest.approx(3.0) and manual.status == "pass"
     assert by["fused hand position error, occluded, mean"].shown.startswith("2.50 cm")

@@ -18,6 +18,7 @@ from handctl.body.hand import (
     forward_kinematics,
 )
 from handctl.errors import ConfigError, ShapeError
+from handctl.fusion.error_model import AngleErrorModel
 from handctl.fusion.learned_merge import (
     MAX_CORRECTION_RAD,
     N_CHAIN_FEATURES,
@@ -29,7 +30,7 @@ from handctl.fusion.learned_merge import (
     load_learned_merge,
     merge_features,
 )
-from handctl.fusion.local import LocalFusionParams, fuse_local_batch
+from handctl.fusion.local import LocalFusionParams, fuse_local_batch, local_params_for
 from handctl.fusion.setup import build_live_setup
 
 NO_FINGER = np.zeros(5, dtype=bool)
@@ -225,6 +226,18 @@ def test_the_fusion_setup_recalibrates_a_side_model_only() -> None:
 class _Depth:
     def estimate_batch(self, frames: Any, intrinsics: Any) -> list[Any]:
         return []
+
+
+def test_local_params_for_names_the_merges_and_reads_a_fitted_file(tmp_path: Path) -> None:
+    assert isinstance(local_params_for("learned").error_model, LearnedMerge)
+    assert isinstance(local_params_for("error-model").error_model, AngleErrorModel)
+    assert local_params_for("alpha").error_model is None
+    mine = _fitted(2)
+    own = local_params_for(str(mine.save(tmp_path / "mine.json"))).error_model
+    assert isinstance(own, LearnedMerge)
+    np.testing.assert_allclose(own.merge_weights, mine.merge_weights, atol=1e-6)
+    with pytest.raises(ConfigError, match="merge must be one of"):
+        local_params_for("median")
 
 
 def test_round_trip_bad_files_and_the_shipped_merge(tmp_path: Path) -> None:

@@ -143,3 +143,5 @@ def test_options_are_checked() -> None:
         TrackerOptions(reorder_window_s=-0.1)
     with pytest.raises(ConfigError, match="queue_size"):
         TrackerOptions(queue_size=0)
+    with pytest.raises(ConfigError, match="merge must be one of"):
+        TrackerOptions(merge="median")
