@@ -58,6 +58,7 @@ from handctl.geometry.checks import FloatArray, check_shape
 __all__ = [
     "LEARNED_MERGE_FORMAT",
     "MAX_CORRECTION_RAD",
+    "N_CHAIN_FEATURES",
     "LearnedMerge",
     "RecalibratedGlove",
     "chain_disagreement",
