@@ -70,7 +70,7 @@ from handctl.body.hand import (
 )
 from handctl.fusion.error_model import AngleErrorModel, fit_error_model, load_error_model
 from handctl.fusion.learned_merge import (
-    N_CHAIN_FEATURES,
+    N_MERGE_FEATURES,
     LearnedMerge,
     fit_glove_recalibration,
     fit_merge_weights,
@@ -583,7 +583,7 @@ def fit_learned_from_demos(folders: list[Path], out: Path, cache: bool) -> dict[
     )
     # The merge is fitted on what the engine gives it: the recalibrated glove, the depth angles
     # on the bases merged with it, the per-angle α and the chain offsets it passes on.
-    stage = LearnedMerge(A, np.zeros((4 * N_ANGLES + N_CHAIN_FEATURES, N_ANGLES)))
+    stage = LearnedMerge(A, np.zeros((N_MERGE_FEATURES, N_ANGLES)))
     glove, depth, truth, alpha, chain = [], [], [], [], []
     for inp in inputs:
         inp["glove"] = stage.recalibrate_glove(inp["glove_raw"])

@@ -59,6 +59,7 @@ __all__ = [
     "LEARNED_MERGE_FORMAT",
     "MAX_CORRECTION_RAD",
     "N_CHAIN_FEATURES",
+    "N_MERGE_FEATURES",
     "LearnedMerge",
     "RecalibratedGlove",
     "chain_disagreement",
@@ -75,7 +76,8 @@ N_CHAIN_FEATURES = 3 * FINGER_CHAINS.shape[0] * 3
 _CHAIN_UNIT_M = 0.1
 """Chain offsets enter the merge in decimetres, near the angles' scale (fitting is unscaled)."""
 _N_GLOVE_FEATURES = N_ANGLES + 1
-_N_MERGE_FEATURES = 4 * N_ANGLES + N_CHAIN_FEATURES
+N_MERGE_FEATURES = 4 * N_ANGLES + N_CHAIN_FEATURES
+"""Rows of :attr:`LearnedMerge.merge_weights`: the angle features, then the chain block."""
 _SHIPPED = "learned_merge.json"
 _EPS_RAD = 0.01
 
@@ -173,8 +175,8 @@ def chain_disagreement(
         raise ShapeError("depth joints must be finite where their confidence is above 0")
     base, chain = FINGER_CHAINS[:, :1], FINGER_CHAINS[:, 1:]
     gate = np.minimum(a[:, chain], a[:, base])[..., None]  # (N, 5, 3, 1)
-    d = np.where(a[..., None] > 0, d, 0.0)
     off = (d[:, chain] - d[:, base]) - (g[:, chain] - g[:, base])
+    # A missing joint (NaN, α 0) makes its offsets NaN; the gate's where drops them.
     return np.where(gate > 0, gate * off / _CHAIN_UNIT_M, 0.0).reshape(n, N_CHAIN_FEATURES)
 
 
@@ -216,7 +218,7 @@ class LearnedMerge:
     def __post_init__(self) -> None:
         for name, want in (
             ("glove_weights", (_N_GLOVE_FEATURES, N_ANGLES)),
-            ("merge_weights", (_N_MERGE_FEATURES, N_ANGLES)),
+            ("merge_weights", (N_MERGE_FEATURES, N_ANGLES)),
         ):
             arr = np.array(getattr(self, name), dtype=np.float64)
             if arr.shape != want or not np.isfinite(arr).all():
@@ -473,7 +475,7 @@ def fit_merge_weights(
     if not np.isfinite(t).all():
         raise ShapeError("truth must be finite")
     X = _features(g, depth, alpha_angle, chain)
-    if X.shape[0] <= 2 * _N_MERGE_FEATURES:
+    if X.shape[0] <= 2 * N_MERGE_FEATURES:
         raise ShapeError(f"{X.shape[0]} frames; the merge needs more")
     return _lad(X, t - g, ridge)
 

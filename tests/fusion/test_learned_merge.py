@@ -22,6 +22,7 @@ from handctl.fusion.error_model import AngleErrorModel
 from handctl.fusion.learned_merge import (
     MAX_CORRECTION_RAD,
     N_CHAIN_FEATURES,
+    N_MERGE_FEATURES,
     LearnedMerge,
     RecalibratedGlove,
     chain_disagreement,
@@ -54,7 +55,7 @@ def _constructed(seed: int, n: int) -> dict[str, np.ndarray]:
     return {"truth": truth, "glove": glove, "depth": depth, "alpha": alpha}
 
 
-ZERO_MERGE = np.zeros((4 * N_ANGLES + N_CHAIN_FEATURES, N_ANGLES))
+ZERO_MERGE = np.zeros((N_MERGE_FEATURES, N_ANGLES))
 
 
 def _no_chain(n: int) -> np.ndarray:
