@@ -32,10 +32,19 @@ depth and the *recalibrated* glove (what the engine's glove source is), and
 and angle whichever of depth and recalibrated glove is nearer the truth (uses truth: a bound, not
 a method).
 
+Novel motion (``--demo DIR... --novel-motion TRAIN_DIR...``): every simulated user's fingers play
+excerpts of the same two ICVL sequences (:func:`motion_library`), so held-out users move through
+poses the fit has seen. For each sequence, the merge is refitted (with the learned merge's
+ridges) on the training users' frames of the other one and scored on the held-out users' frames
+of this one (:func:`motion_sequence` tells which sequence a frame plays), beside the paper's α
+rule and the glove as it comes (``novel_motion``).
+
 Fitting (``--fit DIR... --out PATH``): the learned merge from demo folders of *training* subjects
 (``train-NNNN``, the users the depth network and the base glove were trained on; other names
 are refused: the no-leak rule): the recalibration on every camera frame, then the merge on the
-merged frames with the recalibrated glove, written as JSON (the shipped one is
+merged frames with the recalibrated glove, with the ridges that did best on users and motion
+left out of the fit (:func:`select_ridges`, leave-one-motion-out over the training users; about
+8 minutes on 48 users), written as JSON (the shipped one is
 ``handctl/fusion/error_models/learned_merge.json``). ``--fit-error-model DIR...`` fits the
 per-angle error model the same way (``handctl/fusion/error_models/default.json``).
 
@@ -46,7 +55,7 @@ Prints one JSON object.
 
 Run: ``python benchmarks/bench_local_fusion.py [--frames N]
 [--session TAKE.mcap --subject NAME [--plot fig8.png] [--seed S]]
-[--demo DIR... [--learned PATH] [--error-model PATH]]
+[--demo DIR... [--learned PATH] [--error-model PATH] [--novel-motion TRAIN_DIR...]]
 [--fit DIR... --out PATH] [--fit-error-model DIR... --out PATH]``
 """
 
@@ -93,6 +102,12 @@ GLOVE_CORR_FRAMES = 30.0
 CAMERA_LATENCY_NS = 25_000_000
 GLOVE_LATENCY_NS = 4_000_000
 TRAINING_PREFIX = "train-"
+# A frame plays an ICVL sequence when its true pose lies this near one of its poses (rad, over
+# the 21 angles; poses of one sequence lie about 0.01 rad apart, a cross-fade moves away).
+MOTION_MATCH_RAD = 0.15
+# Ridges tried by select_ridges, per fitted frame (the fit's ridge is this times its frames).
+RIDGE_GRID_RECAL = (1e-4, 0.05, 0.2, 0.7)
+RIDGE_GRID_MERGE = (1e-4, 0.003, 0.03, 0.1)
 
 
 def _smooth_noise(rng: np.random.Generator, n: int, k: int, corr_frames: float) -> np.ndarray:
@@ -574,39 +589,231 @@ def _fit_provenance(inputs: list[dict[str, Any]], fitted_by: str, frames: str) -
     }
 
 
-def fit_learned_from_demos(folders: list[Path], out: Path, cache: bool) -> dict[str, Any]:
-    """Fit the learned merge on training subjects' demo folders and write it (module docstring)."""
-    inputs = _training_inputs(folders, cache)
-    A = fit_glove_recalibration(
-        np.concatenate([inp["glove"] for inp in inputs]),
-        np.concatenate([inp["truth"] for inp in inputs]),
-    )
+def motion_library(icvl_dir: Path | None = None) -> list[np.ndarray]:
+    """The finger motions the simulator plays, one (T, 21) rad array per ICVL sequence.
+
+    The same trajectories the simulated rig follows (:func:`handctl.sim.scenarios.
+    smooth_finger_frames` of :func:`handctl.sim.icvl.icvl_sequences`), from ``icvl_dir`` or the
+    rig's default (``../shared/data/icvl``). Every simulated subject, training or held out,
+    moves its fingers through excerpts of these few sequences, so a model fitted on training
+    subjects has seen the held-out subjects' poses: :func:`motion_sequence` lets a fit be checked
+    on motion it has not seen.
+    """
+    from handctl.sim.icvl import icvl_sequences
+    from handctl.sim.scenarios import smooth_finger_frames
+    from handctl.sim.world import resolve_icvl_dir
+
+    folder = icvl_dir or resolve_icvl_dir("auto")
+    if folder is None:
+        raise SystemExit("no ICVL folder (../shared/data/icvl) to tell the motions apart")
+    seqs = icvl_sequences(folder)
+    return [smooth_finger_frames(seqs[name]) for name in sorted(seqs)]
+
+
+def motion_sequence(truth: np.ndarray, library: list[np.ndarray]) -> np.ndarray:
+    """Which library sequence each frame's true pose comes from.
+
+    Parameters
+    ----------
+    truth : ndarray, shape (N, 21), rad
+        True angles (NaN rows allowed).
+    library : list of ndarray, each (T_k, 21), rad
+        :func:`motion_library`.
+
+    Returns
+    -------
+    ndarray, shape (N,), int
+        Index of the sequence holding the nearest library pose (Euclidean over the 21 angles),
+        or -1 where none lies within :data:`MOTION_MATCH_RAD` (cross-fades, the protocol's held
+        poses, non-finite rows): such frames belong to no motion and are left out of the check.
+    """
+    from scipy.spatial import cKDTree
+
+    poses = np.concatenate(library)
+    owner = np.concatenate([np.full(len(seq), k) for k, seq in enumerate(library)])
+    out = np.full(len(truth), -1)
+    ok = np.isfinite(truth).all(axis=1)
+    if ok.any():
+        dist, idx = cKDTree(poses).query(truth[ok])
+        out[ok] = np.where(dist <= MOTION_MATCH_RAD, owner[idx], -1)
+    return out
+
+
+def _fit_learned(
+    inputs: list[dict[str, Any]], rows: list[np.ndarray], ridge_recal: float, ridge_merge: float
+) -> tuple[LearnedMerge, int, int]:
+    """The learned merge fitted on the given frames of each input; ridges are per fitted frame.
+
+    Returns the merge and the numbers of frames the recalibration and the merge were fitted on.
+    """
+    g_raw = np.concatenate([inp["glove_raw"][r] for inp, r in zip(inputs, rows, strict=True)])
+    truth = np.concatenate([inp["truth"][r] for inp, r in zip(inputs, rows, strict=True)])
+    A = fit_glove_recalibration(g_raw, truth, ridge=ridge_recal * len(truth))
     # The merge is fitted on what the engine gives it: the recalibrated glove, the depth angles
     # on the bases merged with it, the per-angle α and the chain offsets it passes on.
     stage = LearnedMerge(A, np.zeros((N_MERGE_FEATURES, N_ANGLES)))
-    glove, depth, truth, alpha, chain = [], [], [], [], []
-    for inp in inputs:
-        inp["glove"] = stage.recalibrate_glove(inp["glove_raw"])
-        fused = _fuse(inp, LocalFusionParams(error_model=stage))
-        m = fused.hand_mode == "merged"
-        glove.append(inp["glove"][m])
+    glove, depth, ref, alpha, chain = [], [], [], [], []
+    for inp, r in zip(inputs, rows, strict=True):
+        recal = {**inp, "glove": stage.recalibrate_glove(inp["glove_raw"])}
+        fused = _fuse(recal, LocalFusionParams(error_model=stage))
+        m = (fused.hand_mode == "merged") & r
+        glove.append(recal["glove"][m])
         depth.append(fused.depth_angles[m])
-        truth.append(inp["truth"][m])
+        ref.append(inp["truth"][m])
         alpha.append(fused.depth_alpha[m])
         chain.append(fused.chain_disagreement[m])
+    n_merge = int(sum(len(x) for x in glove))
     M = fit_merge_weights(
-        *(np.concatenate(x) for x in (glove, depth, truth, alpha, chain)),
+        *(np.concatenate(x) for x in (glove, depth, ref, alpha, chain)),
+        ridge=ridge_merge * n_merge,
     )
+    return LearnedMerge(A, M, ("side",), "min"), len(truth), n_merge
+
+
+def _merged_mae(learned: LearnedMerge, inp: dict[str, Any], rows: np.ndarray) -> dict[str, float]:
+    """Joint MAE (rad) on ``rows`` of the glove as it comes, recalibrated, and merged."""
+    recal = {**inp, "glove": learned.recalibrate_glove(inp["glove_raw"])}
+    merged = _fuse(recal, LocalFusionParams(error_model=learned)).angles
+    return {
+        k: float(angle_accuracy(v, inp["truth"], rows)["joint_mae_rad"])
+        for k, v in (("glove_raw", inp["glove_raw"]), ("glove", recal["glove"]), ("merged", merged))
+    }
+
+
+def _motion_folds(inputs: list[dict[str, Any]]) -> list[tuple[list[np.ndarray], list[int], int]]:
+    """Leave-one-motion-out folds over training users: fit on one half of the users' frames of
+    one motion, check on the other half's frames of every other motion (fit rows, check users,
+    check motion); neither the users nor the poses of a check were fitted on."""
+    motions = sorted({int(k) for inp in inputs for k in np.unique(inp["motion"]) if k >= 0})
+    if len(motions) < 2 or len(inputs) < 2:
+        raise SystemExit("the ridge selection needs two users and two motions at least")
+    folds = []
+    for half in (0, 1):
+        fit_users = [i for i in range(len(inputs)) if i % 2 == half]
+        check_users = [i for i in range(len(inputs)) if i % 2 != half]
+        for m in motions:
+            rows = [
+                (inp["motion"] == m) if i in fit_users else np.zeros(len(inp["truth"]), bool)
+                for i, inp in enumerate(inputs)
+            ]
+            folds.append((rows, check_users, m))
+    return folds
+
+
+def select_ridges(inputs: list[dict[str, Any]]) -> dict[str, Any]:
+    """The ridges (per fitted frame) that generalise best to users *and* motions not fitted on.
+
+    Every input needs ``motion`` (:func:`motion_sequence`). For each pair of ridges in
+    :data:`RIDGE_GRID_RECAL` x :data:`RIDGE_GRID_MERGE`, the merge is fitted on each fold of
+    :func:`_motion_folds` and scored by the merged joint MAE over the glove's as it comes, on the
+    check users' frames of the motions the fold did not fit; the pair with the lowest mean wins.
+    Held-out motion, not just held-out users, because every simulated user plays the same few
+    ICVL sequences: a fit checked on the same poses rewards memorising them (a recalibration
+    that helps there makes the glove worse on the other sequence).
+    """
+    folds = _motion_folds(inputs)
+    table = []
+    for lam_a in RIDGE_GRID_RECAL:
+        for lam_m in RIDGE_GRID_MERGE:
+            ratios, recal = [], []
+            for rows, check_users, motion in folds:
+                learned, _, _ = _fit_learned(inputs, rows, lam_a, lam_m)
+                for i in check_users:
+                    inp = inputs[i]
+                    unseen = (inp["motion"] >= 0) & (inp["motion"] != motion)
+                    if unseen.sum() < 10:
+                        continue
+                    mae = _merged_mae(learned, inp, unseen)
+                    ratios.append(mae["merged"] / mae["glove_raw"])
+                    recal.append(mae["glove"] / mae["glove_raw"])
+            table.append(
+                {
+                    "ridge_recal": lam_a,
+                    "ridge_merge": lam_m,
+                    "merged_over_glove_raw": float(np.mean(ratios)),
+                    "recal_over_glove_raw": float(np.mean(recal)),
+                }
+            )
+    best = min(table, key=lambda r: r["merged_over_glove_raw"])
+    return {"ridge_recal": best["ridge_recal"], "ridge_merge": best["ridge_merge"], "grid": table}
+
+
+def fit_learned_from_demos(
+    folders: list[Path],
+    out: Path,
+    cache: bool,
+    ridges: tuple[float, float] | None = None,
+    library: list[np.ndarray] | None = None,
+) -> dict[str, Any]:
+    """Fit the learned merge on training subjects' demo folders and write it (module docstring).
+
+    ``ridges`` (recalibration, merge; per fitted frame) skips the selection
+    (:func:`select_ridges`); ``library`` replaces :func:`motion_library` (tests).
+    """
+    inputs = _training_inputs(folders, cache)
+    if ridges is None:
+        library = motion_library() if library is None else library
+        for inp in inputs:
+            inp["motion"] = motion_sequence(inp["truth"], library)
+        selection = select_ridges(inputs)
+        ridges = (selection["ridge_recal"], selection["ridge_merge"])
+    else:
+        selection = {"ridge_recal": ridges[0], "ridge_merge": ridges[1], "grid": "given"}
+    every = [np.ones(len(inp["truth"]), bool) for inp in inputs]
+    stage, n_recal, n_merge = _fit_learned(inputs, every, *ridges)
     prov = _fit_provenance(
         inputs,
         "benchmarks/bench_local_fusion.py --fit",
         "recalibration on every camera frame, merge on the merged frames",
     )
-    prov["frames"] = int(sum(len(inp["truth"]) for inp in inputs))
-    prov["merge_frames"] = int(sum(len(x) for x in glove))
-    learned = LearnedMerge(A, M, ("side",), "min", prov)
+    prov["frames"] = n_recal
+    prov["merge_frames"] = n_merge
+    prov["ridge_per_frame"] = {"recalibration": ridges[0], "merge": ridges[1]}
+    prov["ridge_selection"] = "leave-one-motion-out over training users (select_ridges)"
+    learned = LearnedMerge(stage.glove_weights, stage.merge_weights, ("side",), "min", prov)
     learned.save(out)
-    return {"written": str(out), "subjects": prov["subjects"], "merge_frames": prov["merge_frames"]}
+    return {
+        "written": str(out),
+        "subjects": prov["subjects"],
+        "merge_frames": n_merge,
+        "ridge_selection": selection,
+    }
+
+
+def novel_motion(
+    train_folders: list[Path], held_out: list[Path], learned: LearnedMerge, cache: bool
+) -> dict[str, Any]:
+    """The held-out users' figures on motion the merge was not fitted on.
+
+    For each ICVL sequence: the learned merge refitted (with ``learned``'s ridges) on the
+    training users' frames of the *other* sequences, then scored on the held-out users' frames of
+    this one, with the paper's α rule and the glove as it comes beside it. Joint MAE, rad, and
+    each over the glove as it comes; means over users and sequences.
+    """
+    library = motion_library()
+    inputs = _training_inputs(train_folders, cache)
+    for inp in inputs:
+        inp["motion"] = motion_sequence(inp["truth"], library)
+    ridge = learned.provenance.get("ridge_per_frame", {"recalibration": 1.0, "merge": 1.0})
+    per = []
+    for m in range(len(library)):
+        rows = [(inp["motion"] >= 0) & (inp["motion"] != m) for inp in inputs]
+        refit, _, _ = _fit_learned(inputs, rows, ridge["recalibration"], ridge["merge"])
+        for folder in held_out:
+            inp = demo_inputs(folder, cache)
+            unseen = motion_sequence(inp["truth"], library) == m
+            if unseen.sum() < 10:
+                continue
+            mae = _merged_mae(refit, inp, unseen)
+            alpha = _fuse(inp, LocalFusionParams(), "glove_raw").angles
+            alpha_mae = angle_accuracy(alpha, inp["truth"], unseen)["joint_mae_rad"]
+            mae["merged_alpha"] = float(alpha_mae)  # type: ignore[arg-type]
+            per.append(mae)
+    mean = {k: float(np.mean([p[k] for p in per])) for k in per[0]}
+    over = {
+        k: float(np.mean([p[k] / p["glove_raw"] for p in per])) for k in per[0] if k != "glove_raw"
+    }
+    return {"ridge_per_frame": ridge, "joint_mae_rad": mean, "over_glove_raw": over}
 
 
 def fit_from_demos(folders: list[Path], out: Path, cache: bool) -> dict[str, Any]:
@@ -655,6 +862,13 @@ def main() -> None:
     ap.add_argument("--error-model", type=Path, help="error model for --demo; default: shipped")
     ap.add_argument("--learned", type=Path, help="learned merge for --demo; default: shipped")
     ap.add_argument(
+        "--novel-motion",
+        type=Path,
+        nargs="+",
+        help="training users' demo folders: with --demo, also score the merge on motion it was "
+        "not fitted on",
+    )
+    ap.add_argument(
         "--fit", type=Path, nargs="+", help="training users' demo folders: fit the learned merge"
     )
     ap.add_argument(
@@ -676,6 +890,10 @@ def main() -> None:
         learned = load_learned_merge(args.learned)
         model = load_error_model(args.error_model)
         report = demo_accuracy(args.demo, learned, model, not args.no_cache)
+        if args.novel_motion:
+            report["novel_motion"] = novel_motion(
+                args.novel_motion, args.demo, learned, not args.no_cache
+            )
         print(json.dumps(_round(report), indent=2))
         return
 

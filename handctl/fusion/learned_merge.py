@@ -33,6 +33,11 @@ Two linear maps, both fitted on *training* subjects only (written by
 Both are fitted (:func:`fit_glove_recalibration`, then :func:`fit_merge_weights` on the
 recalibrated glove) by least absolute deviations (the evaluation's metric is a mean absolute
 error), smoothed (``sqrt(r^2 + eps^2)``) and ridge-regularised, from the least-squares solution.
+The shipped fit's ridges were chosen on motion it had not seen (``select_ridges`` in the
+benchmark; the values per fitted frame are in the file's provenance): every simulated user's
+fingers play excerpts of the same two ICVL sequences, so a map checked only on held-out users
+is checked on poses it was fitted on, and a weakly regularised recalibration that helps there
+makes the glove worse on the other sequence.
 
 A correction is capped at :data:`MAX_CORRECTION_RAD` per angle: a linear map fitted on training
 users is not trusted far outside what it saw.

@@ -15,11 +15,32 @@ from handctl.body.hand import sample_angles as sample
 from handctl.fusion.learned_merge import load_learned_merge
 
 
-def _folder(root: Path, subject: str, seed: int, n: int = 300) -> Path:
-    """A demo folder holding only the benchmark's caches: a depth track and the glove inputs."""
+def _motions(n: int = 150) -> list[np.ndarray]:
+    """Two constructed finger motions (a library as motion_library gives): poses scattered
+    about two random centres, far apart from each other."""
+    rng = np.random.default_rng(99)
+    centres = [0.15 + 0.6 * sample(rng).clip(-0.2, 1.0) for _ in range(2)]
+    return [c + rng.normal(0.0, 0.08, (n, c.shape[0])) for c in centres]
+
+
+def _folder(
+    root: Path,
+    subject: str,
+    seed: int,
+    n: int = 300,
+    glove_bias: tuple[float, float] = (0.25, 0.25),
+    glove_gain: float = 0.7,
+) -> Path:
+    """A demo folder holding only the benchmark's caches: a depth track and the glove inputs.
+
+    The hand plays the two :func:`_motions` one after the other (with a little pose noise); the
+    glove has the gain ``glove_gain`` and, in motion k, the offset ``glove_bias[k]``.
+    """
     rng = np.random.default_rng(seed)
     shape = hand_shape_from_anthropometry(0.185, rng)
-    truth = np.stack([0.15 + 0.6 * sample(rng).clip(-0.2, 1.0) for _ in range(n)])
+    lib = _motions(n // 2)
+    truth = np.concatenate(lib) + rng.normal(0.0, 0.005, (n, lib[0].shape[1]))
+    bias = np.repeat(np.asarray(glove_bias), n // 2)[:, None]
     R = Rotation.random(n, random_state=seed).as_matrix()
     joints = forward_kinematics(truth, shape) @ np.swapaxes(R, -1, -2) + np.array([0, 0.05, 0.45])
     joints = joints + rng.normal(0.0, 0.004, joints.shape)
@@ -39,7 +60,7 @@ def _folder(root: Path, subject: str, seed: int, n: int = 300) -> Path:
     np.savez(
         folder / "test.inputs.npz",
         subject=subject,
-        glove=0.7 * truth + 0.25 + rng.normal(0.0, 0.05, truth.shape),
+        glove=glove_gain * truth + bias + rng.normal(0.0, 0.05, truth.shape),
         truth=truth,
         bones=shape.bone_lengths_m,
         offsets=shape.base_offsets_m,
@@ -52,10 +73,11 @@ def _folder(root: Path, subject: str, seed: int, n: int = 300) -> Path:
 def test_fit_on_training_folders_and_score_a_held_out_one(tmp_path: Path) -> None:
     train = [_folder(tmp_path, f"train-990{i}", i) for i in range(3)]
     out = tmp_path / "learned.json"
-    fitted = bench.fit_learned_from_demos(train, out, cache=True)
+    fitted = bench.fit_learned_from_demos(train, out, cache=True, ridges=(1e-4, 1e-4))
     assert fitted["subjects"] == ["train-9900", "train-9901", "train-9902"]
     learned = load_learned_merge(out)
-    assert learned.provenance["merge_frames"] == fitted["merge_frames"] > 500
+    assert learned.provenance["merge_frames"] == fitted["merge_frames"] > 400
+    assert learned.provenance["ridge_per_frame"] == {"recalibration": 1e-4, "merge": 1e-4}
 
     held_out = _folder(tmp_path, "eval-9900", 10)
     report = bench.demo_accuracy([held_out], learned, bench.load_error_model(), cache=True)
@@ -71,3 +93,50 @@ def test_fit_refuses_users_that_are_not_training_subjects(tmp_path: Path) -> Non
     with pytest.raises(SystemExit, match="not a training subject"):
         bench.fit_learned_from_demos([folder], tmp_path / "x.json", cache=True)
     assert not (tmp_path / "x.json").exists()
+
+
+def test_motion_sequence_names_the_nearest_motion_and_leaves_others_out() -> None:
+    lib = _motions()
+    frames = np.stack([lib[1][10] + 0.01, lib[0][100], lib[0][0] + 1.0, np.full(21, np.nan)])
+    assert bench.motion_sequence(frames, lib).tolist() == [1, 0, -1, -1]
+
+
+def test_motion_folds_check_on_users_and_motion_they_did_not_fit() -> None:
+    inputs = [{"truth": np.zeros((4, 21)), "motion": np.array([0, 0, 1, -1])} for _ in range(4)]
+    folds = bench._motion_folds(inputs)
+    assert len(folds) == 4  # two halves of the users x two motions
+    for rows, check_users, motion in folds:
+        fitted_users = {i for i, r in enumerate(rows) if r.any()}
+        assert fitted_users and not fitted_users & set(check_users)
+        assert all((inputs[i]["motion"][r] == motion).all() for i, r in enumerate(rows))
+
+
+def test_select_ridges_holds_out_motion_not_just_users(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # The glove's offset differs between the two motions: a recalibration fitted on one motion
+    # makes the glove worse on the other, though it is right for any user on the same motion.
+    # Checked on held-out users of the *same* motion, the weak ridge would win.
+    train = [
+        _folder(tmp_path, f"train-980{i}", i, n=300, glove_bias=(0.3, -0.3), glove_gain=1.0)
+        for i in range(6)
+    ]
+    monkeypatch.setattr(bench, "RIDGE_GRID_RECAL", (1e-4, 30.0))
+    monkeypatch.setattr(bench, "RIDGE_GRID_MERGE", (1e-4,))
+    inputs = bench._training_inputs(train, cache=True)
+    for inp in inputs:
+        inp["motion"] = bench.motion_sequence(inp["truth"], _motions(150))
+    picked = bench.select_ridges(inputs)
+    assert picked["ridge_recal"] == 30.0
+    weak, strong = picked["grid"]
+    assert weak["recal_over_glove_raw"] > 1.2 > strong["recal_over_glove_raw"]
+    # The control: on held-out users of the motion it was fitted on, the weak ridge is right.
+    rows = [(inp["motion"] == 0) & (i % 2 == 0) for i, inp in enumerate(inputs)]
+    fit, _, _ = bench._fit_learned(inputs, rows, 1e-4, 1e-4)
+    same = bench._merged_mae(fit, inputs[1], inputs[1]["motion"] == 0)
+    assert same["glove"] < 0.5 * same["glove_raw"]
+
+    out = tmp_path / "learned.json"
+    fitted = bench.fit_learned_from_demos(train, out, cache=True, library=_motions(150))
+    assert fitted["ridge_selection"]["ridge_recal"] == 30.0
+    assert load_learned_merge(out).provenance["ridge_per_frame"]["recalibration"] == 30.0
