@@ -781,20 +781,30 @@ def fit_learned_from_demos(
 
 
 def novel_motion(
-    train_folders: list[Path], held_out: list[Path], learned: LearnedMerge, cache: bool
+    train_folders: list[Path],
+    held_out: list[Path],
+    learned: LearnedMerge,
+    cache: bool,
+    library: list[np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """The held-out users' figures on motion the merge was not fitted on.
 
     For each ICVL sequence: the learned merge refitted (with ``learned``'s ridges) on the
     training users' frames of the *other* sequences, then scored on the held-out users' frames of
     this one, with the paper's α rule and the glove as it comes beside it. Joint MAE, rad, and
-    each over the glove as it comes; means over users and sequences.
+    each over the glove as it comes; means over users and sequences. ``library`` replaces
+    :func:`motion_library` (tests).
     """
-    library = motion_library()
+    library = motion_library() if library is None else library
     inputs = _training_inputs(train_folders, cache)
     for inp in inputs:
         inp["motion"] = motion_sequence(inp["truth"], library)
-    ridge = learned.provenance.get("ridge_per_frame", {"recalibration": 1.0, "merge": 1.0})
+    prov = learned.provenance
+    # Files fitted before the selection used a ridge of 1 over all their frames.
+    ridge = prov.get("ridge_per_frame") or {
+        "recalibration": 1.0 / float(prov.get("frames", 1)),
+        "merge": 1.0 / float(prov.get("merge_frames", 1)),
+    }
     per = []
     for m in range(len(library)):
         rows = [(inp["motion"] >= 0) & (inp["motion"] != m) for inp in inputs]

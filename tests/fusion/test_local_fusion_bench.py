@@ -140,3 +140,21 @@ def test_select_ridges_holds_out_motion_not_just_users(
     fitted = bench.fit_learned_from_demos(train, out, cache=True, library=_motions(150))
     assert fitted["ridge_selection"]["ridge_recal"] == 30.0
     assert load_learned_merge(out).provenance["ridge_per_frame"]["recalibration"] == 30.0
+
+
+def test_novel_motion_scores_a_merge_on_the_motion_it_left_out(tmp_path: Path) -> None:
+    def folders(prefix: str, seeds: range) -> list[Path]:
+        return [
+            _folder(tmp_path, f"{prefix}-97{i:02d}", i, glove_bias=(0.3, -0.3), glove_gain=1.0)
+            for i in seeds
+        ]
+
+    train, held_out = folders("train", range(4)), folders("eval", range(10, 12))
+    out = tmp_path / "learned.json"
+    bench.fit_learned_from_demos(train, out, cache=True, ridges=(1e-4, 1e-4))
+    learned = load_learned_merge(out)
+    report = bench.novel_motion(train, held_out, learned, cache=True, library=_motions(150))
+    assert report["ridge_per_frame"] == {"recalibration": 1e-4, "merge": 1e-4}
+    # Fitted on one motion's offset, the recalibration makes the glove worse on the other.
+    assert report["over_glove_raw"]["glove"] > 1.2
+    assert set(report["joint_mae_rad"]) == {"glove_raw", "glove", "merged", "merged_alpha"}
