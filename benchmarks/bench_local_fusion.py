@@ -62,6 +62,7 @@ Run: ``python benchmarks/bench_local_fusion.py [--frames N]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -639,6 +640,13 @@ def motion_sequence(truth: np.ndarray, library: list[np.ndarray]) -> np.ndarray:
     return out
 
 
+def _label_motion(inputs: list[dict[str, Any]], library: list[np.ndarray]) -> list[dict[str, Any]]:
+    """``inputs``, each given ``motion``: :func:`motion_sequence` of its truth."""
+    for inp in inputs:
+        inp["motion"] = motion_sequence(inp["truth"], library)
+    return inputs
+
+
 def _fit_learned(
     inputs: list[dict[str, Any]], rows: list[np.ndarray], ridge_recal: float, ridge_merge: float
 ) -> tuple[LearnedMerge, int, int]:
@@ -753,9 +761,7 @@ def fit_learned_from_demos(
     inputs = _training_inputs(folders, cache)
     if ridges is None:
         library = motion_library() if library is None else library
-        for inp in inputs:
-            inp["motion"] = motion_sequence(inp["truth"], library)
-        selection = select_ridges(inputs)
+        selection = select_ridges(_label_motion(inputs, library))
         ridges = (selection["ridge_recal"], selection["ridge_merge"])
     else:
         selection = {"ridge_recal": ridges[0], "ridge_merge": ridges[1], "grid": "given"}
@@ -770,7 +776,7 @@ def fit_learned_from_demos(
     prov["merge_frames"] = n_merge
     prov["ridge_per_frame"] = {"recalibration": ridges[0], "merge": ridges[1]}
     prov["ridge_selection"] = "leave-one-motion-out over training users (select_ridges)"
-    learned = LearnedMerge(stage.glove_weights, stage.merge_weights, ("side",), "min", prov)
+    learned = dataclasses.replace(stage, provenance=prov)
     learned.save(out)
     return {
         "written": str(out),
@@ -796,26 +802,25 @@ def novel_motion(
     :func:`motion_library` (tests).
     """
     library = motion_library() if library is None else library
-    inputs = _training_inputs(train_folders, cache)
-    for inp in inputs:
-        inp["motion"] = motion_sequence(inp["truth"], library)
+    inputs = _label_motion(_training_inputs(train_folders, cache), library)
     prov = learned.provenance
     # Files fitted before the selection used a ridge of 1 over all their frames.
     ridge = prov.get("ridge_per_frame") or {
         "recalibration": 1.0 / float(prov.get("frames", 1)),
         "merge": 1.0 / float(prov.get("merge_frames", 1)),
     }
+    tests = _label_motion([demo_inputs(folder, cache) for folder in held_out], library)
+    # The α rule is fitted on nothing: one fusion per held-out user serves every sequence.
+    alpha_rule = [_fuse(inp, LocalFusionParams(), "glove_raw").angles for inp in tests]
     per = []
     for m in range(len(library)):
         rows = [(inp["motion"] >= 0) & (inp["motion"] != m) for inp in inputs]
         refit, _, _ = _fit_learned(inputs, rows, ridge["recalibration"], ridge["merge"])
-        for folder in held_out:
-            inp = demo_inputs(folder, cache)
-            unseen = motion_sequence(inp["truth"], library) == m
+        for inp, alpha in zip(tests, alpha_rule, strict=True):
+            unseen = inp["motion"] == m
             if unseen.sum() < 10:
                 continue
             mae = _merged_mae(refit, inp, unseen)
-            alpha = _fuse(inp, LocalFusionParams(), "glove_raw").angles
             alpha_mae = angle_accuracy(alpha, inp["truth"], unseen)["joint_mae_rad"]
             mae["merged_alpha"] = float(alpha_mae)  # type: ignore[arg-type]
             per.append(mae)
