@@ -18,9 +18,11 @@ is a plain copy::
     cp RUN/model.pt handctl/perception/weights/depth_pose.pt
     cp RUN/model.json handctl/perception/weights/depth_pose.json
 
-The shipped default weights are ``model.pt``/``model.json`` of the last of three runs, each
-starting from the one before (``init_weights``) on more renders (a larger ``data.n_takes``
-reuses the cached takes and renders only new subjects) with a lower peak rate::
+The shipped default weights are ``model.pt``/``model.json`` of the last of four runs, each
+starting from the one before (``init_weights``). The first three train on more renders each (a
+larger ``data.n_takes`` reuses the cached takes and renders only new subjects) with a lower peak
+rate; the fourth fine-tunes on the same renders with the joint and bone losses
+(``loss_joint``, ``loss_bone``, :func:`loss_terms`)::
 
     handctl train depth --out runs/depth/default --epochs 5 --set workers=2 --set threads=1
     mkdir -p runs/depth/v2/data && cp -l runs/depth/default/data/*.npz runs/depth/v2/data/
@@ -29,10 +31,15 @@ reuses the cached takes and renders only new subjects) with a lower peak rate::
     mkdir -p runs/depth/v3/data && cp -l runs/depth/v2/data/*.npz runs/depth/v3/data/
     handctl train depth --out runs/depth/v3 --epochs 4 --set workers=2 --set threads=1 \
         --set lr=5e-4 --set data.n_takes=480 --set init_weights=runs/depth/v2/model.pt
+    mkdir -p runs/depth/v4/data && cp -l runs/depth/v3/data/*.npz runs/depth/v4/data/
+    handctl train depth --out runs/depth/v4 --epochs 6 --set workers=2 --set threads=2 \
+        --set lr=3e-4 --set data.n_takes=480 --set init_weights=runs/depth/v3/model.pt \
+        --set loss_joint=0.1 --set loss_bone=0.2
 
 on a 2-core CPU (200 takes, 14,147 samples, 1,110 steps, about 6 + 12 min of rendering and
 training; then 384 takes, 27,112 samples, 2,120 steps, 4 + 20 min; then 480 takes, 33,849
-samples, 2,116 steps, 3 + 20 min). Copying the cached renders saves rendering them again.
+samples, 2,116 steps, 3 + 20 min; then the same samples, 3,174 steps, 28 min).
+Copying the cached renders saves rendering them again.
 Takes 0-383 were rendered with the hand locator of git 942eb07, before crop.py's forearm-stub
 and occluder-edge rules, takes 384-479 with those rules; a fresh run renders every take with
 the current locator, so its crops, and hence its weights, differ slightly.
@@ -100,6 +107,12 @@ class TrainConfig:
     loss_heat2d: float = doc_field(1.0, "weight of the 2-D heatmap loss")
     loss_heat3d: float = doc_field(1.0, "weight of the 3-D heatmap loss")
     loss_offset: float = doc_field(0.2, "weight of the unit-offset loss")
+    loss_joint: float = doc_field(
+        0.0, "weight of the L1 loss on the voted joints (through the aggregation)"
+    )
+    loss_bone: float = doc_field(
+        0.0, "weight of the L1 loss on the voted bone vectors (joint minus parent)"
+    )
     workers: int = doc_field(1, "processes rendering the training data")
     threads: int = doc_field(
         0, "torch CPU threads (0: torch's default; 1 is faster on a busy 2-core machine)"
@@ -176,12 +189,32 @@ class TrainResult:
 
 
 def loss_terms(
-    outputs: dict[str, Any], target: dict[str, Any], config: TrainConfig
+    outputs: dict[str, Any],
+    target: dict[str, Any],
+    config: TrainConfig,
+    crops: Any | None = None,
+    joints_n: Any | None = None,
+    heat_weight: Any | None = None,
 ) -> dict[str, Any]:
     """The loss terms of a batch (torch scalars) and their weighted ``total``.
 
     2-D and 3-D heatmaps: mean squared error over all pixels (3-D only on surface pixels);
     offsets: mean squared error where the 3-D target is positive (near the joint).
+
+    With ``loss_joint`` or ``loss_bone`` > 0 (they need ``crops`` (B, 1, S, S), ``joints_n``
+    (B, 23, 3) crop-normalised and ``heat_weight`` (B, 23)), the joints are voted from the maps
+    as at inference (:func:`~handctl.perception.network.aggregate`, differentiable in the
+    closeness and offsets of the chosen pixels) and compared with the labels: ``joint`` is the
+    mean L1 distance of the joints with a 2-D target (``heat_weight > 0``), ``bone`` that of the
+    bone vectors (joint minus its parent) whose two ends have one. The map losses alone leave
+    each joint's votes to settle on their own; the fusion reads angles, which are made of bone
+    directions, so a loss on the bones trains what the angles need (fine-tuning the shipped
+    network with them cut its joint-angle error on six held-out users from 0.171 to 0.107 rad).
+
+    Raises
+    ------
+    ConfigError
+        A joint or bone loss asked for without the crops and labels.
     """
     import torch
 
@@ -193,7 +226,24 @@ def loss_terms(
     near = (target["heat3d"] > 0).float().unsqueeze(2)
     loff = torch.sum(((outputs["offset"] - target["offset"]) ** 2) * near) / (near.sum() * 3 + 1e-6)
     total = config.loss_heat2d * l2d + config.loss_heat3d * l3d + config.loss_offset * loff
-    return {"total": total, "heat2d": l2d, "heat3d": l3d, "offset": loff}
+    terms = {"heat2d": l2d, "heat3d": l3d, "offset": loff}
+    if config.loss_joint > 0 or config.loss_bone > 0:
+        if crops is None or joints_n is None or heat_weight is None:
+            raise ConfigError("loss_joint and loss_bone need the crops, joints and heat weights")
+        from handctl.body.hand import JOINT_PARENTS
+        from handctl.perception.network import aggregate
+
+        pred = aggregate(outputs, crops, config.model.network())
+        seen = (heat_weight > 0).to(pred.dtype)
+        lj = ((pred - joints_n).abs().sum(-1) * seen).sum() / (seen.sum() + 1e-6)
+        child = [j for j, p in enumerate(JOINT_PARENTS) if p >= 0]
+        parent = [JOINT_PARENTS[j] for j in child]
+        both = seen[:, child] * seen[:, parent]
+        bone_err = (pred[:, child] - pred[:, parent]) - (joints_n[:, child] - joints_n[:, parent])
+        lb = (bone_err.abs().sum(-1) * both).sum() / (both.sum() + 1e-6)
+        total = total + config.loss_joint * lj + config.loss_bone * lb
+        terms.update(joint=lj, bone=lb)
+    return {"total": total, **terms}
 
 
 def joint_errors_mm(
@@ -362,7 +412,9 @@ def train(
                 sigma_px=config.model.sigma_px,
             )
             out = model(x)
-            terms = loss_terms(out, tgt, config)
+            terms = loss_terms(
+                out, tgt, config, x, joints_all[idx].to(device), weight_all[idx].to(device)
+            )
             opt.zero_grad(set_to_none=True)
             terms["total"].backward()
             opt.step()

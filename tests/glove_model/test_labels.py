@@ -329,13 +329,13 @@ def test_read_glove_without_topic_is_a_clear_error(tmp_path: Path) -> None:
 
 @pytest.fixture(scope="module")
 def short_take(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
-    """A 5 s take with the hand in view, and its copy without truth."""
+    """A 10 s take with the hand in view, and its copy without truth."""
     from handctl.cli.main import main
     from handctl.session.strip import strip_truth
 
     folder = tmp_path_factory.mktemp("labels_take")
     path = folder / "free.mcap"
-    args = ["--scenario", "free", "--subject", "eval-0006", "--seed", "2", "--duration", "5"]
+    args = ["--scenario", "free", "--subject", "eval-0006", "--seed", "2", "--duration", "10"]
     assert main(["record", "--quiet", "--out", str(path), *args]) == 0
     return path, strip_truth(path, folder / "free_no_truth.mcap")
 
@@ -371,7 +371,10 @@ def test_labels_from_the_real_network_without_truth(short_take: tuple[Path, Path
     estimator = DepthPoseEstimator.load()
     results = []
     for session in (path, stripped):
-        track = estimate_depth_track(session, estimator, frames=20)
+        # 10 s, every frame: the fine-tuned network (v4) is less sure of the ring finger's distal
+        # bone than v3 was (in the first 5 s, 5 of 150 frames see it with alpha >= 0.6, against
+        # 34), so 20 frames of a 5 s take held no confident view of it.
+        track = estimate_depth_track(session, estimator)
         bones = calibrate_bones(track, min_frames=3)
         labels = depth_angle_labels(track, bones.shape)
         glove_t, glove, names = read_glove(session)

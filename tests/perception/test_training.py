@@ -12,7 +12,7 @@ import torch
 from handctl.cli.main import main
 from handctl.errors import ConfigError
 from handctl.perception.dataset import DataConfig, build_dataset, render_take
-from handctl.perception.training import resolve_config, tiny_config, train
+from handctl.perception.training import TrainConfig, resolve_config, tiny_config, train
 
 
 @pytest.fixture(scope="module")
@@ -136,3 +136,77 @@ def test_cli_trains_the_tiny_preset(tmp_path: Path, capsys: pytest.CaptureFixtur
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("error:") and "bogus" in err[-1]
     assert main(["train", "glove"]) == 2
+
+
+def _flat_scene(config: TrainConfig) -> tuple[torch.Tensor, torch.Tensor, dict]:
+    """A flat surface with joints just under it, and the maps that vote them exactly."""
+    from handctl.perception.network import N_JOINTS, pixel_points, targets
+
+    net = config.model.network()
+    x = torch.zeros(2, 1, net.input_size, net.input_size)
+    points, _ = pixel_points(x, net)
+    rng = np.random.default_rng(7)
+    idx = rng.integers(3, net.input_size // 2 - 3, (2, N_JOINTS, 2))
+    under_skin = np.array([0.01, -0.02, 0.08])
+    j = np.stack(
+        [[points[b, :, r, c].numpy() + under_skin for r, c in idx[b]] for b in range(2)]
+    ).astype(np.float32)
+    joints = torch.from_numpy(j)
+    tgt = targets(x, joints, torch.ones(2, N_JOINTS), net)
+    return x, joints, tgt
+
+
+def test_joint_and_bone_losses_score_the_voted_joints() -> None:
+    from handctl.perception.training import loss_terms
+
+    cfg = tiny_config()
+    cfg.loss_joint, cfg.loss_bone = 0.5, 2.0
+    x, joints, tgt = _flat_scene(cfg)
+    maps = {k: tgt[k].clone().requires_grad_(True) for k in ("heat2d", "heat3d", "offset")}
+    seen = torch.ones(joints.shape[:2])
+    exact = loss_terms(maps, tgt, cfg, x, joints, seen)
+    assert float(exact["joint"]) < 1e-4 and float(exact["bone"]) < 1e-4
+    # Labels moved as a whole: every joint is off by the shift, no bone is.
+    shift = torch.tensor([0.02, -0.01, 0.01])
+    moved = loss_terms(maps, tgt, cfg, x, joints + shift, seen)
+    assert float(moved["joint"]) == pytest.approx(0.04, abs=1e-4)
+    assert float(moved["bone"]) < 1e-4
+    # One joint moved alone: its bones to the parent and to its children are off.
+    one = joints.clone()
+    one[:, 5] += shift
+    bent = loss_terms(maps, tgt, cfg, x, one, seen)
+    assert float(bent["bone"]) > 1e-3
+    assert float(bent["total"]) == pytest.approx(
+        float(bent["heat2d"] + bent["heat3d"] + cfg.loss_offset * bent["offset"])
+        + 0.5 * float(bent["joint"])
+        + 2.0 * float(bent["bone"]),
+        rel=1e-5,
+    )
+    bent["total"].backward()
+    assert float(maps["offset"].grad.abs().sum()) > 0
+    assert float(maps["heat3d"].grad.abs().sum()) > 0
+    # Joints without a 2-D target do not count.
+    unseen = seen.clone()
+    unseen[:, 5] = 0
+    assert float(loss_terms(maps, tgt, cfg, x, one, unseen)["joint"]) < 1e-4
+    with pytest.raises(ConfigError, match="loss_joint"):
+        loss_terms(maps, tgt, cfg)
+
+
+def test_without_joint_losses_the_terms_are_the_map_losses() -> None:
+    from handctl.perception.training import loss_terms
+
+    cfg = tiny_config()
+    _, _, tgt = _flat_scene(cfg)
+    terms = loss_terms({k: tgt[k] for k in ("heat2d", "heat3d", "offset")}, tgt, cfg)
+    assert set(terms) == {"total", "heat2d", "heat3d", "offset"}
+    assert float(terms["total"]) == pytest.approx(0.0, abs=1e-9)
+
+
+def test_training_with_the_bone_loss_logs_it(tmp_path: Path) -> None:
+    cfg = tiny_config()
+    cfg.loss_joint, cfg.loss_bone = 0.1, 0.2
+    train(cfg, tmp_path / "bones")
+    m = json.loads((tmp_path / "bones" / "metrics.jsonl").read_text().splitlines()[-1])
+    assert np.isfinite(m["loss_bone"]) and m["loss_bone"] > 0 and m["loss_joint"] > 0
+    assert m["loss_total"] > m["loss_heat2d"] + m["loss_heat3d"]
