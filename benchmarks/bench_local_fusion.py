@@ -66,7 +66,7 @@ import dataclasses
 import json
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -109,6 +109,11 @@ MOTION_MATCH_RAD = 0.15
 # Ridges tried by select_ridges, per fitted frame (the fit's ridge is this times its frames).
 RIDGE_GRID_RECAL = (1e-4, 0.05, 0.2, 0.7)
 RIDGE_GRID_MERGE = (1e-4, 0.003, 0.03, 0.1)
+# The fit's alpha_reduction and ambiguous_finger rule (LearnedMerge). With the fine-tuned depth
+# network (v4), on the six held-out users at the ridges chosen for ("min", "glove"): merged /
+# recalibrated glove joint MAE 0.878x for ("min", "glove"), 0.852x for ("min", "alpha"), 0.837x
+# for ("mean", "alpha").
+FIT_RULES: tuple[Literal["min", "mean", "product"], Literal["glove", "alpha"]] = ("mean", "alpha")
 
 
 def _smooth_noise(rng: np.random.Generator, n: int, k: int, corr_frames: float) -> np.ndarray:
@@ -659,7 +664,7 @@ def _fit_learned(
     A = fit_glove_recalibration(g_raw, truth, ridge=ridge_recal * len(truth))
     # The merge is fitted on what the engine gives it: the recalibrated glove, the depth angles
     # on the bases merged with it, the per-angle α and the chain offsets it passes on.
-    stage = LearnedMerge(A, np.zeros((N_MERGE_FEATURES, N_ANGLES)))
+    stage = LearnedMerge(A, np.zeros((N_MERGE_FEATURES, N_ANGLES)), ("side",), *FIT_RULES)
     glove, depth, ref, alpha, chain = [], [], [], [], []
     for inp, r in zip(inputs, rows, strict=True):
         recal = {**inp, "glove": stage.recalibrate_glove(inp["glove_raw"])}
@@ -675,7 +680,7 @@ def _fit_learned(
         *(np.concatenate(x) for x in (glove, depth, ref, alpha, chain)),
         ridge=ridge_merge * n_merge,
     )
-    return LearnedMerge(A, M, ("side",), "min"), len(truth), n_merge
+    return LearnedMerge(A, M, ("side",), *FIT_RULES), len(truth), n_merge
 
 
 def _merged_mae(learned: LearnedMerge, inp: dict[str, Any], rows: np.ndarray) -> dict[str, float]:

@@ -24,9 +24,14 @@ Two linear maps, both fitted on *training* subjects only (written by
     positions still say: a short distal bone turns millimetres of depth noise into large angle
     errors, while the tip's offset keeps its size.
 
-  A joint without confidence, and every joint of an ambiguous finger (whose α the local fusion
-  sets to 0), contributes nothing; an angle whose own confidence is 0 keeps the glove's value (the
-  paper's α = 0 limit). Each angle's correction may use the whole hand's disagreement: the depth
+  A joint without confidence contributes nothing; an angle whose own confidence is 0 keeps the
+  glove's value (the paper's α = 0 limit). Whether an ambiguous finger (Sec. 4.1) is the
+  glove's (the paper: its α set to 0) or is merged by its own, low, α is the merge's
+  :attr:`LearnedMerge.ambiguous_finger`, the rule it was fitted with. The shipped merge uses
+  ``"alpha"``: with the fine-tuned depth network a finger flagged ambiguous still holds joints
+  the fitted weights can use (on the held-out users, merged joint MAE 0.852× the recalibrated
+  glove against 0.878× with the paper's rule), and the α gating of every feature already
+  discounts it. Each angle's correction may use the whole hand's disagreement: the depth
   errors are correlated across joints (a finger's DIP error follows its PIP's), which a per-angle
   weight cannot use.
 
@@ -210,6 +215,10 @@ class LearnedMerge:
         Glove model kinds (``GloveModel.kind``) the recalibration was fitted on and applies to.
     alpha_reduction : {"min", "mean", "product"}
         How the joint α an angle depends on become its α.
+    ambiguous_finger : {"glove", "alpha"}
+        The local fusion's rule for an ambiguous finger the merge was fitted with
+        (:class:`~handctl.fusion.local.LocalFusionParams`); the fusion applies it with this
+        merge. Files without the key were fitted with ``"glove"``.
     provenance : dict
         Subjects, takes, frames, objective, revision.
     """
@@ -218,6 +227,7 @@ class LearnedMerge:
     merge_weights: FloatArray
     glove_kinds: tuple[str, ...] = ("side",)
     alpha_reduction: Literal["min", "mean", "product"] = "min"
+    ambiguous_finger: Literal["glove", "alpha"] = "glove"
     provenance: Mapping[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -237,6 +247,10 @@ class LearnedMerge:
         if self.alpha_reduction not in ("min", "mean", "product"):
             raise ShapeError(
                 f"alpha_reduction must be 'min', 'mean' or 'product', got {self.alpha_reduction!r}"
+            )
+        if self.ambiguous_finger not in ("glove", "alpha"):
+            raise ShapeError(
+                f"ambiguous_finger must be 'glove' or 'alpha', got {self.ambiguous_finger!r}"
             )
 
     def recalibrate_glove(self, glove: ArrayLike) -> FloatArray:
@@ -298,6 +312,7 @@ class LearnedMerge:
             "format": LEARNED_MERGE_FORMAT,
             "glove_kinds": list(self.glove_kinds),
             "alpha_reduction": self.alpha_reduction,
+            "ambiguous_finger": self.ambiguous_finger,
             "glove_weights": [[round(float(v), 7) for v in r] for r in self.glove_weights],
             "merge_weights": [[round(float(v), 7) for v in r] for r in self.merge_weights],
             "provenance": dict(self.provenance),
@@ -323,6 +338,7 @@ class LearnedMerge:
                 merge_weights=np.asarray(data["merge_weights"], dtype=np.float64),
                 glove_kinds=tuple(data["glove_kinds"]),
                 alpha_reduction=data["alpha_reduction"],
+                ambiguous_finger=data.get("ambiguous_finger", "glove"),
                 provenance=dict(data.get("provenance", {})),
             )
         except KeyError as exc:

@@ -44,8 +44,8 @@ finger and hand ambiguity of Sec. 4.1), the glove pose (21 angles) and the subje
    all its joints); an ambiguous hand, a frame without a depth pose, or one with fewer than three
    usable alignment nodes takes the glove pose whole, placed at the fallback pose if one is given
    (the last known or predicted hand pose), else left in ``H``. With
-   ``LocalFusionParams(ambiguous_finger="alpha")`` the finger flags are ignored and such a finger
-   is merged by its α.
+   ``LocalFusionParams(ambiguous_finger="alpha")``, or a learned merge fitted that way (the
+   shipped one), the finger flags are ignored and such a finger is merged by its α.
 6. **Rebuild.** The output joints are forward kinematics of the merged angles on the merged base
    joints: each chain hangs from its merged base with the subject's bone lengths, so every long
    finger lies in one plane containing the hand's dorsal axis (the collinearity of Fig. 6) and
@@ -176,7 +176,8 @@ class LocalFusionParams:
         Merge the angles by this table's minimum-variance weights
         (:meth:`~handctl.fusion.error_model.AngleErrorModel.merge`) or by the learned linear
         correction (:meth:`~handctl.fusion.learned_merge.LearnedMerge.merge`) instead of by α;
-        ``angle_alpha`` is then the model's own ``alpha_reduction``. None: the paper's α rule.
+        ``angle_alpha`` is then the model's own ``alpha_reduction`` (and, for a learned merge,
+        ``ambiguous_finger`` its own ``ambiguous_finger``). None: the paper's α rule.
         :func:`~handctl.fusion.learned_merge.load_learned_merge` and
         :func:`~handctl.fusion.error_model.load_error_model` give the shipped ones.
     """
@@ -499,7 +500,13 @@ def fuse_local_batch(
             else _bool_rows(hand_ambiguous, n, None, "hand_ambiguous")
         )
         ok = np.ones(n, dtype=bool) if found is None else _bool_rows(found, n, None, "found")
-        if prm.ambiguous_finger == "glove":
+        # A learned merge brings the finger rule it was fitted with.
+        finger_rule = (
+            prm.error_model.ambiguous_finger
+            if isinstance(prm.error_model, LearnedMerge)
+            else prm.ambiguous_finger
+        )
+        if finger_rule == "glove":
             # An ambiguous finger is the glove's, base joint included.
             a = np.where(fa[:, _FINGER_OF_JOINT] & (_FINGER_OF_JOINT >= 0), 0.0, a)
         usable = finite[:, list(ALIGNMENT_NODES)]

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from handctl.body.hand import (
+    ANGLES,
     FINGER_CHAINS,
     N_ANGLES,
     N_JOINTS,
@@ -272,3 +273,53 @@ def test_round_trip_bad_files_and_the_shipped_merge(tmp_path: Path) -> None:
         fit_glove_recalibration(np.zeros((10, N_ANGLES)), np.zeros((10, N_ANGLES)))
     with pytest.raises(ShapeError, match="error_model"):
         LocalFusionParams(error_model="learned")  # type: ignore[arg-type]
+
+
+def test_the_merge_brings_the_ambiguous_finger_rule_it_was_fitted_with(tmp_path: Path) -> None:
+    shape, _ = _hand(1)
+    angles = np.zeros((1, N_ANGLES))
+    # Depth sees every joint of the glove pose, the index bent by 0.3 rad at the PIP; the
+    # index finger is flagged ambiguous, with its joints at α 0.5.
+    bent = angles.copy()
+    pip = [a.name for a in ANGLES].index("index_pip_flex")
+    bent[0, pip] = 0.3
+    joints_Sc = forward_kinematics(bent, shape) + np.array([0.0, 0.0, 0.4])
+    alpha = np.ones((1, N_JOINTS))
+    alpha[0, FINGER_CHAINS[1]] = 0.5
+    finger_amb = np.zeros((1, 5), dtype=bool)
+    finger_amb[0, 1] = True
+    # A merge that takes the depth angle where it has any confidence.
+    M = ZERO_MERGE.copy()
+    M[np.arange(N_ANGLES), np.arange(N_ANGLES)] = 1.0 / 0.5  # first block: α wrap(d - g)
+    weights = {}
+    for rule in ("glove", "alpha"):
+        merge = LearnedMerge(
+            np.zeros((N_ANGLES + 1, N_ANGLES)),
+            M,
+            ("side",),
+            "min",
+            rule,  # type: ignore[arg-type]
+        )
+        assert load_learned_merge(merge.save(tmp_path / f"{rule}.json")).ambiguous_finger == rule
+        fused = fuse_local_batch(
+            angles,
+            shape,
+            joints_Sc=joints_Sc,
+            alpha=alpha,
+            finger_ambiguous=finger_amb,
+            hand_ambiguous=np.zeros(1, dtype=bool),
+            # The params' own rule is overridden by the merge's.
+            params=LocalFusionParams(ambiguous_finger="glove", error_model=merge),
+        )
+        weights[rule] = fused.alpha_used[0, pip]
+        if rule == "alpha":
+            assert fused.angles[0, pip] == pytest.approx(0.3, abs=0.02)
+    assert weights["glove"] == 0.0 and weights["alpha"] > 0.9
+    # A file written before the rule was stored was fitted with the paper's.
+    record = merge.to_dict()
+    del record["ambiguous_finger"]
+    (tmp_path / "old.json").write_text(json.dumps(record))
+    assert load_learned_merge(tmp_path / "old.json").ambiguous_finger == "glove"
+    (tmp_path / "bad.json").write_text(json.dumps({**record, "ambiguous_finger": "depth"}))
+    with pytest.raises(ConfigError, match="ambiguous_finger"):
+        load_learned_merge(tmp_path / "bad.json")
