@@ -4,6 +4,7 @@ The local-fusion limits are checked here for the learned merge as well."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -224,7 +225,13 @@ def _frame(seed: int) -> tuple[object, np.ndarray, np.ndarray, np.ndarray]:
 @pytest.mark.parametrize("which", ["error_model", "learned_merge"])
 def test_model_fusion_keeps_the_alpha_zero_and_ambiguity_limits(which: str) -> None:
     shape, _, depth, glove = _frame(7)
-    model = _trusting_model(0.8) if which == "error_model" else load_learned_merge()
+    # The shipped learned merge gives an ambiguous finger its own α (the rule it was fitted
+    # with; test_learned_merge checks it); with the paper's rule it keeps the paper's limits.
+    model = (
+        _trusting_model(0.8)
+        if which == "error_model"
+        else dataclasses.replace(load_learned_merge(), ambiguous_finger="glove")
+    )
     params = LocalFusionParams(error_model=model)
     zero = fuse_local(
         glove,
