@@ -209,7 +209,8 @@ def loss_terms(
     bone vectors (joint minus its parent) whose two ends have one. The map losses alone leave
     each joint's votes to settle on their own; the fusion reads angles, which are made of bone
     directions, so a loss on the bones trains what the angles need (fine-tuning the shipped
-    network with them cut its joint-angle error on six held-out users from 0.171 to 0.107 rad).
+    network with them cut the depth joint-angle error on six held-out users from 0.320 to
+    0.234 rad, ``local.depth`` of ``benchmarks/bench_local_fusion.py --demo``).
 
     Raises
     ------
