@@ -60,6 +60,7 @@ from typing import Any
 import numpy as np
 
 from handctl import __version__
+from handctl.body.hand import JOINT_PARENTS
 from handctl.config.fields import doc_field
 from handctl.errors import ConfigError, HandctlError
 from handctl.optimisation import load_initial_weights, start_optimisation
@@ -188,6 +189,11 @@ class TrainResult:
     metrics: dict[str, float]
 
 
+# The bones of the joint and bone losses: every joint with a parent, and that parent.
+_BONE_CHILD: list[int] = [j for j, p in enumerate(JOINT_PARENTS) if p >= 0]
+_BONE_PARENT: list[int] = [JOINT_PARENTS[j] for j in _BONE_CHILD]
+
+
 def loss_terms(
     outputs: dict[str, Any],
     target: dict[str, Any],
@@ -231,14 +237,12 @@ def loss_terms(
     if config.loss_joint > 0 or config.loss_bone > 0:
         if crops is None or joints_n is None or heat_weight is None:
             raise ConfigError("loss_joint and loss_bone need the crops, joints and heat weights")
-        from handctl.body.hand import JOINT_PARENTS
         from handctl.perception.network import aggregate
 
         pred = aggregate(outputs, crops, config.model.network())
         seen = (heat_weight > 0).to(pred.dtype)
         lj = ((pred - joints_n).abs().sum(-1) * seen).sum() / (seen.sum() + 1e-6)
-        child = [j for j, p in enumerate(JOINT_PARENTS) if p >= 0]
-        parent = [JOINT_PARENTS[j] for j in child]
+        child, parent = _BONE_CHILD, _BONE_PARENT
         both = seen[:, child] * seen[:, parent]
         bone_err = (pred[:, child] - pred[:, parent]) - (joints_n[:, child] - joints_n[:, parent])
         lb = (bone_err.abs().sum(-1) * both).sum() / (both.sum() + 1e-6)
