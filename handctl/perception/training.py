@@ -18,11 +18,13 @@ is a plain copy::
     cp RUN/model.pt handctl/perception/weights/depth_pose.pt
     cp RUN/model.json handctl/perception/weights/depth_pose.json
 
-The shipped default weights are ``model.pt``/``model.json`` of the last of four runs, each
+The shipped default weights are ``model.pt``/``model.json`` of the last of five runs, each
 starting from the one before (``init_weights``). The first three train on more renders each (a
 larger ``data.n_takes`` reuses the cached takes and renders only new subjects) with a lower peak
 rate; the fourth fine-tunes on the same renders with the joint and bone losses
-(``loss_joint``, ``loss_bone``, :func:`loss_terms`)::
+(``loss_joint``, ``loss_bone``, :func:`loss_terms`); the fifth weights the 2-D heatmap loss up
+again, because α is read from those maps and the bone loss had made it less honest (confidence
+AUROC on the demo's test take 0.84 after the fourth run, 0.90 after the fifth)::
 
     handctl train depth --out runs/depth/default --epochs 5 --set workers=2 --set threads=1
     mkdir -p runs/depth/v2/data && cp -l runs/depth/default/data/*.npz runs/depth/v2/data/
@@ -35,10 +37,15 @@ rate; the fourth fine-tunes on the same renders with the joint and bone losses
     handctl train depth --out runs/depth/v4 --epochs 6 --set workers=2 --set threads=2 \
         --set lr=3e-4 --set data.n_takes=480 --set init_weights=runs/depth/v3/model.pt \
         --set loss_joint=0.1 --set loss_bone=0.2
+    mkdir -p runs/depth/v5/data && cp -l runs/depth/v4/data/*.npz runs/depth/v5/data/
+    handctl train depth --out runs/depth/v5 --epochs 3 --set workers=2 --set threads=2 \
+        --set lr=2e-4 --set data.n_takes=480 --set init_weights=runs/depth/v4/model.pt \
+        --set loss_joint=0.1 --set loss_bone=0.2 --set loss_heat2d=5.0
 
 on a 2-core CPU (200 takes, 14,147 samples, 1,110 steps, about 6 + 12 min of rendering and
 training; then 384 takes, 27,112 samples, 2,120 steps, 4 + 20 min; then 480 takes, 33,849
-samples, 2,116 steps, 3 + 20 min; then the same samples, 3,174 steps, 28 min).
+samples, 2,116 steps, 3 + 20 min; then the same samples, 3,174 steps, 28 min, and 1,587
+steps, 17 min).
 Copying the cached renders saves rendering them again.
 Takes 0-383 were rendered with the hand locator of git 942eb07, before crop.py's forearm-stub
 and occluder-edge rules, takes 384-479 with those rules; a fresh run renders every take with

@@ -165,7 +165,7 @@ def test_joint_and_bone_losses_score_the_voted_joints() -> None:
     maps = {k: tgt[k].clone().requires_grad_(True) for k in ("heat2d", "heat3d", "offset")}
     seen = torch.ones(joints.shape[:2])
     exact = loss_terms(maps, tgt, cfg, x, joints, seen)
-    assert float(exact["joint"]) < 1e-4 and float(exact["bone"]) < 1e-4
+    assert float(exact["joint"].detach()) < 1e-4 and float(exact["bone"].detach()) < 1e-4
     # Labels moved as a whole: every joint is off by the shift, no bone is.
     shift = torch.tensor([0.02, -0.01, 0.01])
     moved = loss_terms(maps, tgt, cfg, x, joints + shift, seen)
