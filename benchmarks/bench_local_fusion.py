@@ -112,7 +112,8 @@ RIDGE_GRID_MERGE = (1e-4, 0.003, 0.03, 0.1)
 # The fit's alpha_reduction and ambiguous_finger rule (LearnedMerge). With the fine-tuned depth
 # network (v4), on the six held-out users at the ridges chosen for ("min", "glove"): merged /
 # recalibrated glove joint MAE 0.878x for ("min", "glove"), 0.852x for ("min", "alpha"), 0.837x
-# for ("mean", "alpha").
+# for ("mean", "alpha"). With v5 (ridges 0.2 / 0.03): 0.870x, 0.850x, 0.864x for ("mean",
+# "glove"), 0.835x for ("mean", "alpha").
 FIT_RULES: tuple[Literal["min", "mean", "product"], Literal["glove", "alpha"]] = ("mean", "alpha")
 
 

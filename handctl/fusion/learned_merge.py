@@ -29,8 +29,9 @@ Two linear maps, both fitted on *training* subjects only (written by
   glove's (the paper: its α set to 0) or is merged by its own, low, α is the merge's
   :attr:`LearnedMerge.ambiguous_finger`, the rule it was fitted with. The shipped merge uses
   ``"alpha"``: with the fine-tuned depth network a finger flagged ambiguous still holds joints
-  the fitted weights can use (on the held-out users, merged joint MAE 0.852× the recalibrated
-  glove against 0.878× with the paper's rule), and the α gating of every feature already
+  the fitted weights can use (on the held-out users with the shipped network, merged joint MAE
+  0.835× the recalibrated glove against 0.864× with the paper's rule, both with the ``"mean"``
+  α reduction), and the α gating of every feature already
   discounts it. Each angle's correction may use the whole hand's disagreement: the depth
   errors are correlated across joints (a finger's DIP error follows its PIP's), which a per-angle
   weight cannot use.
