@@ -371,9 +371,9 @@ def test_labels_from_the_real_network_without_truth(short_take: tuple[Path, Path
     estimator = DepthPoseEstimator.load()
     results = []
     for session in (path, stripped):
-        # 10 s, every frame: the fine-tuned network (v4) is less sure of the ring finger's distal
-        # bone than v3 was (in the first 5 s, 5 of 150 frames see it with alpha >= 0.6, against
-        # 34), so 20 frames of a 5 s take held no confident view of it.
+        # 10 s, every frame: the networks fine-tuned with the bone loss (v4 on) are less sure of
+        # the ring finger's distal bone than v3 was (v4: in the first 5 s, 5 of 150 frames see it
+        # with alpha >= 0.6, against 34), so 20 frames of a 5 s take held no confident view.
         track = estimate_depth_track(session, estimator)
         bones = calibrate_bones(track, min_frames=3)
         labels = depth_angle_labels(track, bones.shape)
