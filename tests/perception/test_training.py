@@ -165,21 +165,21 @@ def test_joint_and_bone_losses_score_the_voted_joints() -> None:
     maps = {k: tgt[k].clone().requires_grad_(True) for k in ("heat2d", "heat3d", "offset")}
     seen = torch.ones(joints.shape[:2])
     exact = loss_terms(maps, tgt, cfg, x, joints, seen)
-    assert float(exact["joint"].detach()) < 1e-4 and float(exact["bone"].detach()) < 1e-4
+    assert exact["joint"].item() < 1e-4 and exact["bone"].item() < 1e-4
     # Labels moved as a whole: every joint is off by the shift, no bone is.
     shift = torch.tensor([0.02, -0.01, 0.01])
     moved = loss_terms(maps, tgt, cfg, x, joints + shift, seen)
-    assert float(moved["joint"]) == pytest.approx(0.04, abs=1e-4)
-    assert float(moved["bone"]) < 1e-4
+    assert moved["joint"].item() == pytest.approx(0.04, abs=1e-4)
+    assert moved["bone"].item() < 1e-4
     # One joint moved alone: its bones to the parent and to its children are off.
     one = joints.clone()
     one[:, 5] += shift
     bent = loss_terms(maps, tgt, cfg, x, one, seen)
-    assert float(bent["bone"]) > 1e-3
-    assert float(bent["total"]) == pytest.approx(
-        float(bent["heat2d"] + bent["heat3d"] + cfg.loss_offset * bent["offset"])
-        + 0.5 * float(bent["joint"])
-        + 2.0 * float(bent["bone"]),
+    assert bent["bone"].item() > 1e-3
+    assert bent["total"].item() == pytest.approx(
+        (bent["heat2d"] + bent["heat3d"] + cfg.loss_offset * bent["offset"]).item()
+        + 0.5 * bent["joint"].item()
+        + 2.0 * bent["bone"].item(),
         rel=1e-5,
     )
     bent["total"].backward()
@@ -188,7 +188,7 @@ def test_joint_and_bone_losses_score_the_voted_joints() -> None:
     # Joints without a 2-D target do not count.
     unseen = seen.clone()
     unseen[:, 5] = 0
-    assert float(loss_terms(maps, tgt, cfg, x, one, unseen)["joint"]) < 1e-4
+    assert loss_terms(maps, tgt, cfg, x, one, unseen)["joint"].item() < 1e-4
     with pytest.raises(ConfigError, match="loss_joint"):
         loss_terms(maps, tgt, cfg)
 
