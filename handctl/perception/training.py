@@ -221,9 +221,10 @@ def loss_terms(
     mean L1 distance of the joints with a 2-D target (``heat_weight > 0``), ``bone`` that of the
     bone vectors (joint minus its parent) whose two ends have one. The map losses alone leave
     each joint's votes to settle on their own; the fusion reads angles, which are made of bone
-    directions, so a loss on the bones trains what the angles need (fine-tuning the shipped
-    network with them cut the depth joint-angle error on six held-out users from 0.320 to
-    0.234 rad, ``local.depth`` of ``benchmarks/bench_local_fusion.py --demo``).
+    directions, so a loss on the bones trains what the angles need (fine-tuning v3 with them,
+    the fourth run of the module docstring, cut the depth joint-angle error on six held-out
+    users from 0.320 to 0.234 rad, ``local.depth`` of ``benchmarks/bench_local_fusion.py
+    --demo``).
 
     Raises
     ------
