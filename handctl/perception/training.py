@@ -417,17 +417,11 @@ def train(
                 break
             idx = order[b * config.batch_size : (b + 1) * config.batch_size]
             x = crops_all[idx].to(device)
-            tgt = targets(
-                x,
-                joints_all[idx].to(device),
-                weight_all[idx].to(device),
-                net_cfg,
-                sigma_px=config.model.sigma_px,
-            )
+            joints = joints_all[idx].to(device)
+            weight = weight_all[idx].to(device)
+            tgt = targets(x, joints, weight, net_cfg, sigma_px=config.model.sigma_px)
             out = model(x)
-            terms = loss_terms(
-                out, tgt, config, x, joints_all[idx].to(device), weight_all[idx].to(device)
-            )
+            terms = loss_terms(out, tgt, config, x, joints, weight)
             opt.zero_grad(set_to_none=True)
             terms["total"].backward()
             opt.step()
