@@ -31,10 +31,9 @@ Two linear maps, both fitted on *training* subjects only (written by
   ``"alpha"``: with the fine-tuned depth network a finger flagged ambiguous still holds joints
   the fitted weights can use (on the held-out users with the shipped network, merged joint MAE
   0.835× the recalibrated glove against 0.864× with the paper's rule, both with the ``"mean"``
-  α reduction), and the α gating of every feature already
-  discounts it. Each angle's correction may use the whole hand's disagreement: the depth
-  errors are correlated across joints (a finger's DIP error follows its PIP's), which a per-angle
-  weight cannot use.
+  α reduction), and the α gating of every feature already discounts it. Each angle's
+  correction may use the whole hand's disagreement: the depth errors are correlated across
+  joints (a finger's DIP error follows its PIP's), which a per-angle weight cannot use.
 
 Both are fitted (:func:`fit_glove_recalibration`, then :func:`fit_merge_weights` on the
 recalibrated glove) by least absolute deviations (the evaluation's metric is a mean absolute
