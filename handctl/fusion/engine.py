@@ -34,13 +34,16 @@ Per stream, in capture order:
   (:func:`~handctl.fusion.local.fuse_local`) waits for the next glove reading, so that the glove
   pose is interpolated at the frame's capture time.
 * **Glove reading**: the glove model turns it into the 21 H_G angles. Every reading gives one
-  glove-only estimate (between camera frames the hand pose is the glove's), placed at the EKF's
+  glove-only estimate (between camera frames the hand pose is the glove's, plus the learned
+  merge's slow per-angle bias when it has a temporal stage), placed at the EKF's
   hand position and at the hand orientation predicted from the forearm IMU (the hand frame
   relative to the forearm IMU as last seen by the camera; the nominal neutral wrist, H = Bf,
   before that).
 
 Every camera frame gives one ``"camera"`` :class:`FusedEstimate` (merged pose, or the glove pose
-whole when the depth pose is ambiguous or missing) and every glove reading one ``"glove"``
+whole when the depth pose is ambiguous or missing; with a learned merge that has one, both
+through its :class:`~handctl.fusion.temporal.TemporalMerge`, the one memory the local fusion
+keeps across frames) and every glove reading one ``"glove"``
 estimate; :meth:`FusionEngine.push` returns them in capture-time order as they complete.
 
 No ground truth reaches the engine: it ignores every topic it does not consume, ``/truth/*``
@@ -75,7 +78,9 @@ from handctl.fusion.global_ekf import (
     ImuReading,
     ImuReadings,
 )
+from handctl.fusion.learned_merge import LearnedMerge
 from handctl.fusion.local import LocalFusionParams, fuse_local, local_params_for
+from handctl.fusion.temporal import TemporalMerge
 from handctl.geometry import matrix_from_quaternion
 from handctl.geometry.camera import CameraIntrinsics
 from handctl.geometry.checks import FloatArray
@@ -355,6 +360,12 @@ class FusionEngine:
         self._ekf: GlobalEkf | None = None
         self._imu_latest: dict[str, ImuReading] = {}
         self._glove_prev: tuple[int, FloatArray] | None = None
+        em = p.local.error_model
+        self._temporal = (
+            TemporalMerge(em.temporal)
+            if isinstance(em, LearnedMerge) and em.temporal is not None
+            else None
+        )
         self._waiting: list[_Frame] = []  # fused into the EKF, waiting for the next glove reading
         self._last_t_ns: int | None = None
         self._counts = {"imu": 0, "glove": 0, "camera": 0, "ignored": 0}
@@ -697,6 +708,16 @@ class FusionEngine:
             fallback_p_Sc_H=frame.p_Sc,
             params=setup.params.local,
         )
+        if self._temporal is not None:
+            merged = res.hand_mode == "merged"
+            angles = self._temporal.step(
+                frame.t_ns,
+                g,
+                res.angles,
+                res.depth_angles if merged else None,
+                res.depth_alpha if merged else None,
+            )
+            res = res.with_angles(angles, setup.hand_shape)
         if res.hand_mode == "merged":
             # The hand's orientation relative to the forearm IMU, for the glove-only frames.
             self._R_Sf_H = frame.R_Sc_Sf.T @ res.R_Sc_H
@@ -729,7 +750,7 @@ class FusionEngine:
         p = ekf.p_Sc
         R_fb = self._R_Sc_Sf() @ self._R_Sf_H
         res = fuse_local(
-            g,
+            g if self._temporal is None else g + self._temporal.offset,
             self._setup.hand_shape,
             fallback_R_Sc_H=R_fb,
             fallback_p_Sc_H=p,

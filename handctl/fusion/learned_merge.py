@@ -46,6 +46,11 @@ makes the glove worse on the other sequence.
 
 A correction is capped at :data:`MAX_CORRECTION_RAD` per angle: a linear map fitted on training
 users is not trusted far outside what it saw.
+
+A merge may carry the settings of a temporal stage (:attr:`LearnedMerge.temporal`,
+:mod:`handctl.fusion.temporal`), chosen with it on training users: the fusion engine passes
+every frame's merged angles through it (the correction smoothed over consecutive merged frames,
+a slow per-angle bias from depth added to every pose).
 """
 
 from __future__ import annotations
@@ -63,6 +68,7 @@ from numpy.typing import ArrayLike
 
 from handctl.body.hand import FINGER_CHAINS, N_ANGLES, N_JOINTS
 from handctl.errors import ConfigError, ShapeError
+from handctl.fusion.temporal import TemporalMergeParams
 from handctl.geometry.checks import FloatArray, check_shape
 
 __all__ = [
@@ -221,6 +227,10 @@ class LearnedMerge:
         merge. Files without the key were fitted with ``"glove"``.
     provenance : dict
         Subjects, takes, frames, objective, revision.
+    temporal : TemporalMergeParams, optional
+        The memory across frames that goes with this merge (:mod:`handctl.fusion.temporal`:
+        the correction smoothed over consecutive merged frames, a slow per-angle bias added to
+        every pose); None (files without the key): each frame on its own.
     """
 
     glove_weights: FloatArray
@@ -229,6 +239,7 @@ class LearnedMerge:
     alpha_reduction: Literal["min", "mean", "product"] = "min"
     ambiguous_finger: Literal["glove", "alpha"] = "glove"
     provenance: Mapping[str, Any] = field(default_factory=dict)
+    temporal: TemporalMergeParams | None = None
 
     def __post_init__(self) -> None:
         for name, want in (
@@ -251,6 +262,10 @@ class LearnedMerge:
         if self.ambiguous_finger not in ("glove", "alpha"):
             raise ShapeError(
                 f"ambiguous_finger must be 'glove' or 'alpha', got {self.ambiguous_finger!r}"
+            )
+        if self.temporal is not None and not isinstance(self.temporal, TemporalMergeParams):
+            raise ShapeError(
+                f"temporal must be TemporalMergeParams or None, got {type(self.temporal).__name__}"
             )
 
     def recalibrate_glove(self, glove: ArrayLike) -> FloatArray:
@@ -307,12 +322,14 @@ class LearnedMerge:
         return g + corr, np.clip(w, 0.0, 1.0)
 
     def to_dict(self) -> dict[str, Any]:
-        """JSON-ready record (``format``, weights, kinds, provenance)."""
+        """JSON-ready record (``format``, weights, kinds, temporal settings, provenance)."""
+        temporal = {} if self.temporal is None else {"temporal": self.temporal.to_dict()}
         return {
             "format": LEARNED_MERGE_FORMAT,
             "glove_kinds": list(self.glove_kinds),
             "alpha_reduction": self.alpha_reduction,
             "ambiguous_finger": self.ambiguous_finger,
+            **temporal,
             "glove_weights": [[round(float(v), 7) for v in r] for r in self.glove_weights],
             "merge_weights": [[round(float(v), 7) for v in r] for r in self.merge_weights],
             "provenance": dict(self.provenance),
@@ -332,8 +349,10 @@ class LearnedMerge:
                 f"not a learned merge (format {data.get('format')!r}, "
                 f"expected {LEARNED_MERGE_FORMAT!r})"
             )
+        temporal = data.get("temporal")
         try:
             return cls(
+                temporal=None if temporal is None else TemporalMergeParams.from_dict(temporal),
                 glove_weights=np.asarray(data["glove_weights"], dtype=np.float64),
                 merge_weights=np.asarray(data["merge_weights"], dtype=np.float64),
                 glove_kinds=tuple(data["glove_kinds"]),

@@ -62,7 +62,7 @@ is one frame. :func:`angle_accuracy` gives the accuracy figures of the paper's T
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -232,6 +232,10 @@ class LocalFusionResult:
     placed : bool
         Whether ``joints_Sc`` is in the camera frame: always in ``"merged"`` mode; in
         ``"glove_only"`` mode only when a fallback pose was given.
+    depth_angles : ndarray, shape (21,), rad
+        The depth angles as the merge measured them (NaN in ``"glove_only"`` mode).
+    depth_alpha : ndarray, shape (21,)
+        Their confidences as the merge was given them (0 in ``"glove_only"`` mode).
     """
 
     angles: FloatArray
@@ -242,6 +246,29 @@ class LocalFusionResult:
     p_Sc_H: FloatArray
     hand_mode: str
     placed: bool
+    depth_angles: FloatArray
+    depth_alpha: FloatArray
+
+    def with_angles(self, angles: ArrayLike, shape: HandShape) -> LocalFusionResult:
+        """The same pose with other finger angles (:mod:`handctl.fusion.temporal`'s output).
+
+        The base joints, wrist nodes, palm and hand frame stay; every finger chain is rebuilt
+        from ``angles`` by forward kinematics and hung from its base (step 6 above), so both
+        representations still agree.
+
+        Parameters
+        ----------
+        angles : array_like, shape (21,), rad
+        shape : HandShape
+            The hand the pose was fused with.
+        """
+        th = check_shape(angles, (N_ANGLES,), "angles")
+        if th.shape != (N_ANGLES,) or not np.isfinite(th).all():
+            raise ShapeError(f"angles must be finite with shape ({N_ANGLES},), got {th.shape}")
+        joints = _hang_chains(
+            self.joints_Sc[None], forward_kinematics(th[None], shape), self.R_Sc_H[None]
+        )[0]
+        return replace(self, angles=th, joints_Sc=joints)
 
 
 @dataclass(frozen=True, eq=False)
@@ -296,6 +323,8 @@ class LocalFusionBatch:
             p_Sc_H=self.p_Sc_H[i],
             hand_mode=str(self.hand_mode[i]),
             placed=bool(self.placed[i]),
+            depth_angles=self.depth_angles[i],
+            depth_alpha=self.depth_alpha[i],
         )
 
 
@@ -310,7 +339,7 @@ def local_params_for(merge: str) -> LocalFusionParams:
     ----------
     merge : str
         ``"learned"`` (the engine's default: the shipped :class:`LearnedMerge`, glove
-        recalibration included), ``"error-model"`` (the shipped per-angle
+        recalibration and temporal stage included), ``"error-model"`` (the shipped per-angle
         :class:`~handctl.fusion.error_model.AngleErrorModel`), ``"alpha"`` (the paper's Eq. 8
         rule, nothing fitted) or the path of a learned-merge ``.json`` (e.g. one fitted on your
         own rig's takes with ``benchmarks/bench_local_fusion.py --fit``).
