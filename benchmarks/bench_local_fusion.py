@@ -22,7 +22,9 @@ labels, separate test take). On each test take: the depth network, the user's si
 (interpolated at the camera frames' capture times, as the fusion engine does; ``glove_raw``),
 the same glove recalibrated as the engine's default learned merge does (``glove``;
 :mod:`handctl.fusion.learned_merge`, the shipped one or ``--learned PATH``), the profile's hand
-shape, and the merge by the learned merge (``merged_learned``, the engine's default), by the
+shape, and the merge by the learned merge (``merged_learned``, the engine's default: the
+per-frame merge, then the merge's temporal stage, :mod:`handctl.fusion.temporal`;
+``merged_learned_per_frame`` is the per-frame merge alone), by the
 per-angle error model on the glove as it comes (``merged_error_model``;
 :mod:`handctl.fusion.error_model`, the shipped one or ``--error-model PATH``) and by the paper's
 α rule (``merged_alpha``), scored as ``handctl eval`` scores ``local``. Merged and glove count on
@@ -44,7 +46,9 @@ Fitting (``--fit DIR... --out PATH``): the learned merge from demo folders of *t
 are refused: the no-leak rule): the recalibration on every camera frame, then the merge on the
 merged frames with the recalibrated glove, with the ridges that did best on users and motion
 left out of the fit (:func:`select_ridges`, leave-one-motion-out over the training users; about
-8 minutes on 48 users), written as JSON (the shipped one is
+8 minutes on 48 users; ``--ridges RECAL MERGE`` gives them instead), and the temporal stage's
+settings that did best on users left out of the fit (:func:`select_temporal`), written as JSON
+(the shipped one is
 ``handctl/fusion/error_models/learned_merge.json``). ``--fit-error-model DIR...`` fits the
 per-angle error model the same way (``handctl/fusion/error_models/default.json``).
 
@@ -56,7 +60,7 @@ Prints one JSON object.
 Run: ``python benchmarks/bench_local_fusion.py [--frames N]
 [--session TAKE.mcap --subject NAME [--plot fig8.png] [--seed S]]
 [--demo DIR... [--learned PATH] [--error-model PATH] [--novel-motion TRAIN_DIR...]]
-[--fit DIR... --out PATH] [--fit-error-model DIR... --out PATH]``
+[--fit DIR... [--ridges RECAL MERGE] --out PATH] [--fit-error-model DIR... --out PATH]``
 """
 
 from __future__ import annotations
@@ -93,6 +97,7 @@ from handctl.fusion.local import (
     fuse_local,
     fuse_local_batch,
 )
+from handctl.fusion.temporal import TemporalMergeParams, temporal_merge_batch
 
 FRAME_BUDGET_MS = 1.0
 GLOVE_SHRINK = 0.35
@@ -115,6 +120,13 @@ RIDGE_GRID_MERGE = (1e-4, 0.003, 0.03, 0.1)
 # for ("mean", "alpha"). With v5 (ridges 0.2 / 0.03): 0.870x, 0.850x, 0.864x for ("mean",
 # "glove"), 0.835x for ("mean", "alpha").
 FIT_RULES: tuple[Literal["min", "mean", "product"], Literal["glove", "alpha"]] = ("mean", "alpha")
+# Temporal settings tried by select_temporal: (smoothing_tau_s, bias_tau_s, bias_gain).
+TEMPORAL_GRID = tuple(
+    (smoothing, tau, gain)
+    for smoothing in (0.0, 0.02, 0.03, 0.05)
+    for tau in (3.0, 10.0, 30.0)
+    for gain in (0.0, 0.3, 0.5, 0.7)
+)
 
 
 def _smooth_noise(rng: np.random.Generator, n: int, k: int, corr_frames: float) -> np.ndarray:
@@ -479,6 +491,23 @@ def _fuse(inp: dict[str, Any], params: LocalFusionParams, glove: str = "glove") 
     return _fuse_track(inp[glove], inp["shape"], inp["track"], params)
 
 
+def _through_time(
+    inp: dict[str, Any], fused: Any, temporal: TemporalMergeParams | None, glove: str = "glove"
+) -> np.ndarray:
+    """The merged angles of a take after the temporal stage (as the engine gives them)."""
+    if temporal is None:
+        return fused.angles
+    return temporal_merge_batch(
+        inp["track"].log_time_ns - CAMERA_LATENCY_NS,
+        inp[glove],
+        fused.angles,
+        fused.depth_angles,
+        fused.depth_alpha,
+        fused.hand_mode == "merged",
+        temporal,
+    )
+
+
 def _scores(inp: dict[str, Any], merged: dict[str, np.ndarray]) -> dict[str, Any]:
     """Accuracy of every source; ratios against the better of depth and the fusion's glove."""
     from handctl.body.hand import inverse_kinematics
@@ -512,6 +541,7 @@ def _scores(inp: dict[str, Any], merged: dict[str, np.ndarray]) -> dict[str, Any
 
 _VARIANTS = (
     "merged_learned",
+    "merged_learned_per_frame",
     "merged_error_model",
     "merged_alpha",
     "oracle_pick_better",
@@ -526,6 +556,7 @@ def demo_accuracy(
     for folder in folders:
         inp = demo_inputs(folder, cache, learned)
         with_learned = _fuse(inp, LocalFusionParams(error_model=learned))
+        learned_angles = _through_time(inp, with_learned, learned.temporal)
         # The error model and the α rule were the merges of the glove as it comes.
         with_model = _fuse(inp, LocalFusionParams(error_model=model), "glove_raw")
         alpha_rule = _fuse(inp, LocalFusionParams(), "glove_raw")
@@ -543,7 +574,8 @@ def demo_accuracy(
                 "local": _scores(
                     inp,
                     {
-                        "merged_learned": with_learned.angles,
+                        "merged_learned": learned_angles,
+                        "merged_learned_per_frame": with_learned.angles,
                         "merged_error_model": with_model.angles,
                         "merged_alpha": alpha_rule.angles,
                         "oracle_pick_better": pick,
@@ -752,17 +784,69 @@ def select_ridges(inputs: list[dict[str, Any]]) -> dict[str, Any]:
     return {"ridge_recal": best["ridge_recal"], "ridge_merge": best["ridge_merge"], "grid": table}
 
 
+def select_temporal(inputs: list[dict[str, Any]], ridges: tuple[float, float]) -> dict[str, Any]:
+    """The temporal stage's settings that do best on users the merge was not fitted on.
+
+    The merge (at ``ridges``) is fitted on every other training user and the settings of
+    :data:`TEMPORAL_GRID` are tried on the takes of the rest, and the other way round; each
+    setting is scored by the mean over those users of merged / recalibrated glove, joint MAE
+    plus the Table 4 metric (the two figures issue 6 asks of the merge). Users, not motion,
+    are held out: the stage works on what persists within one user's take.
+    """
+    halves = [[i for i in range(len(inputs)) if i % 2 == h] for h in (0, 1)]
+    if len(halves[1]) < 2:
+        raise SystemExit("the temporal selection needs four training users at least")
+    takes = []
+    for fit_users, check_users in (halves, halves[::-1]):
+        rows = [
+            np.full(len(inp["truth"]), i in fit_users, dtype=bool) for i, inp in enumerate(inputs)
+        ]
+        learned, _, _ = _fit_learned(inputs, rows, *ridges)
+        for i in check_users:
+            inp = {**inputs[i], "glove": learned.recalibrate_glove(inputs[i]["glove_raw"])}
+            fused = _fuse(inp, LocalFusionParams(error_model=learned))
+            takes.append((inp, fused))
+    table = []
+    for smoothing, tau, gain in TEMPORAL_GRID:
+        prm = TemporalMergeParams(smoothing_tau_s=smoothing, bias_tau_s=tau, bias_gain=gain)
+        mae, dev = [], []
+        for inp, fused in takes:
+            merged = angle_accuracy(_through_time(inp, fused, prm), inp["truth"])
+            glove = angle_accuracy(inp["glove"], inp["truth"])
+            mae.append(merged["joint_mae_rad"] / glove["joint_mae_rad"])  # type: ignore[operator]
+            dev.append(
+                merged["mean_angle_dev_rad"]["mean"] / glove["mean_angle_dev_rad"]["mean"]  # type: ignore[index]
+            )
+        table.append(
+            {
+                **prm.to_dict(),
+                "merged_over_glove_joint_mae": float(np.mean(mae)),
+                "merged_over_glove_mean_angle_dev": float(np.mean(dev)),
+            }
+        )
+    best = min(
+        table,
+        key=lambda r: r["merged_over_glove_joint_mae"] + r["merged_over_glove_mean_angle_dev"],
+    )
+    chosen = TemporalMergeParams.from_dict(
+        {k: best[k] for k in TemporalMergeParams().to_dict()}, "selected temporal settings"
+    )
+    return {"temporal": chosen, "grid": table}
+
+
 def fit_learned_from_demos(
     folders: list[Path],
     out: Path,
     cache: bool,
     ridges: tuple[float, float] | None = None,
     library: list[np.ndarray] | None = None,
+    temporal: TemporalMergeParams | None = None,
 ) -> dict[str, Any]:
     """Fit the learned merge on training subjects' demo folders and write it (module docstring).
 
     ``ridges`` (recalibration, merge; per fitted frame) skips the selection
-    (:func:`select_ridges`); ``library`` replaces :func:`motion_library` (tests).
+    (:func:`select_ridges`), ``temporal`` the temporal stage's (:func:`select_temporal`);
+    ``library`` replaces :func:`motion_library` (tests).
     """
     inputs = _training_inputs(folders, cache)
     if ridges is None:
@@ -781,14 +865,27 @@ def fit_learned_from_demos(
     prov["frames"] = n_recal
     prov["merge_frames"] = n_merge
     prov["ridge_per_frame"] = {"recalibration": ridges[0], "merge": ridges[1]}
-    prov["ridge_selection"] = "leave-one-motion-out over training users (select_ridges)"
-    learned = dataclasses.replace(stage, provenance=prov)
+    prov["ridge_selection"] = (
+        "leave-one-motion-out over training users (select_ridges)"
+        if selection["grid"] != "given"
+        else "given (--ridges)"
+    )
+    if temporal is None:
+        picked = select_temporal(inputs, ridges)
+        temporal, temporal_grid = picked["temporal"], picked["grid"]
+        prov["temporal_selection"] = "two halves of the training users (select_temporal)"
+    else:
+        temporal_grid = "given"
+        prov["temporal_selection"] = "given"
+    learned = dataclasses.replace(stage, provenance=prov, temporal=temporal)
     learned.save(out)
     return {
         "written": str(out),
         "subjects": prov["subjects"],
         "merge_frames": n_merge,
         "ridge_selection": selection,
+        "temporal": temporal.to_dict(),
+        "temporal_selection": temporal_grid,
     }
 
 
@@ -895,6 +992,13 @@ def main() -> None:
     ap.add_argument(
         "--fit-error-model", type=Path, nargs="+", help="the same, fit the per-angle error model"
     )
+    ap.add_argument(
+        "--ridges",
+        type=float,
+        nargs=2,
+        metavar=("RECAL", "MERGE"),
+        help="with --fit: these ridges per fitted frame instead of selecting them",
+    )
     ap.add_argument("--out", type=Path, help="where --fit / --fit-error-model write (JSON)")
     ap.add_argument("--no-cache", action="store_true", help="recompute the depth tracks")
     args = ap.parse_args()
@@ -902,7 +1006,8 @@ def main() -> None:
         if args.out is None:
             ap.error("--fit / --fit-error-model need --out")
         if args.fit:
-            fitted = fit_learned_from_demos(args.fit, args.out, not args.no_cache)
+            ridges = None if args.ridges is None else (args.ridges[0], args.ridges[1])
+            fitted = fit_learned_from_demos(args.fit, args.out, not args.no_cache, ridges)
         else:
             fitted = fit_from_demos(args.fit_error_model, args.out, not args.no_cache)
         print(json.dumps(_round(fitted), indent=2))

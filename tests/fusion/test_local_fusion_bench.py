@@ -13,6 +13,7 @@ from benchmarks import bench_local_fusion as bench
 from handctl.body.hand import N_JOINTS, forward_kinematics, hand_shape_from_anthropometry
 from handctl.body.hand import sample_angles as sample
 from handctl.fusion.learned_merge import load_learned_merge
+from handctl.fusion.temporal import TemporalMergeParams
 
 
 def _motions(n: int = 150) -> list[np.ndarray]:
@@ -30,11 +31,13 @@ def _folder(
     n: int = 300,
     glove_bias: tuple[float, float] = (0.25, 0.25),
     glove_gain: float = 0.7,
+    glove_noise: float = 0.05,
 ) -> Path:
     """A demo folder holding only the benchmark's caches: a depth track and the glove inputs.
 
     The hand plays the two :func:`_motions` one after the other (with a little pose noise); the
-    glove has the gain ``glove_gain`` and, in motion k, the offset ``glove_bias[k]``.
+    glove has the gain ``glove_gain``, in motion k the offset ``glove_bias[k]``, and white noise
+    of ``glove_noise`` rad.
     """
     rng = np.random.default_rng(seed)
     shape = hand_shape_from_anthropometry(0.185, rng)
@@ -60,7 +63,7 @@ def _folder(
     np.savez(
         folder / "test.inputs.npz",
         subject=subject,
-        glove=glove_gain * truth + bias + rng.normal(0.0, 0.05, truth.shape),
+        glove=glove_gain * truth + bias + rng.normal(0.0, glove_noise, truth.shape),
         truth=truth,
         bones=shape.bone_lengths_m,
         offsets=shape.base_offsets_m,
@@ -73,7 +76,10 @@ def _folder(
 def test_fit_on_training_folders_and_score_a_held_out_one(tmp_path: Path) -> None:
     train = [_folder(tmp_path, f"train-990{i}", i) for i in range(3)]
     out = tmp_path / "learned.json"
-    fitted = bench.fit_learned_from_demos(train, out, cache=True, ridges=(1e-4, 1e-4))
+    # Three users are too few to select the temporal stage on halves of them: it is given, and
+    # off (this glove's error is white noise, which no smoothing across frames can follow).
+    off = TemporalMergeParams(smoothing_tau_s=0.0, bias_gain=0.0)
+    fitted = bench.fit_learned_from_demos(train, out, cache=True, ridges=(1e-4, 1e-4), temporal=off)
     assert fitted["subjects"] == ["train-9900", "train-9901", "train-9902"]
     learned = load_learned_merge(out)
     assert learned.provenance["merge_frames"] == fitted["merge_frames"] > 400
@@ -158,3 +164,37 @@ def test_novel_motion_scores_a_merge_on_the_motion_it_left_out(tmp_path: Path) -
     # Fitted on one motion's offset, the recalibration makes the glove worse on the other.
     assert report["over_glove_raw"]["glove"] > 1.2
     assert set(report["joint_mae_rad"]) == {"glove_raw", "glove", "merged", "merged_alpha"}
+
+
+def test_select_temporal_carries_a_per_user_glove_bias_it_can_see(tmp_path: Path) -> None:
+    # Each user's glove is off by its own offset (no common part to recalibrate away); depth is
+    # accurate where it finds the hand (80 % of frames). A bias learned from depth is what the
+    # glove-only frames need, so a gain above 0 must win, on users the merge was not fitted on.
+    def user(name: str, seed: int, bias: float) -> Path:
+        return _folder(tmp_path, name, seed, glove_bias=(bias, bias), glove_gain=1.0, glove_noise=0)
+
+    train = [user(f"train-960{i}", i, b) for i, b in enumerate((0.25, -0.2, 0.3, -0.25))]
+    inputs = bench._training_inputs(train, cache=True)
+    # A strong recalibration ridge: with four users an affine map of the glove angles could
+    # tell the users apart by their offsets and learn each one's.
+    ridges = (30.0, 1e-4)
+    picked = bench.select_temporal(inputs, ridges)
+    assert picked["temporal"].bias_gain > 0.0
+    by_gain = {}
+    for row in picked["grid"]:
+        score = row["merged_over_glove_joint_mae"] + row["merged_over_glove_mean_angle_dev"]
+        by_gain.setdefault(row["bias_gain"], []).append(score)
+    assert min(by_gain[0.7]) < min(by_gain[0.0]) - 0.05
+
+    out = tmp_path / "learned.json"
+    fitted = bench.fit_learned_from_demos(train, out, cache=True, ridges=ridges)
+    learned = load_learned_merge(out)
+    assert learned.temporal is not None and learned.temporal.to_dict() == fitted["temporal"]
+    held_out = user("eval-9600", 20, 0.15)
+    report = bench.demo_accuracy([held_out], learned, bench.load_error_model(), cache=True)
+    local = report["users"][0]["local"]
+    # The engine's output (through the temporal stage) against the merge frame by frame.
+    assert (
+        local["merged_learned"]["mean_angle_dev_rad"]
+        < local["merged_learned_per_frame"]["mean_angle_dev_rad"]
+    )
