@@ -91,8 +91,8 @@ class EvalConfig:
     merge: str = doc_field(
         "learned",
         "local merge of depth and glove: learned (fitted on simulated training subjects, glove "
-        "recalibration included), error-model, alpha (the paper's Eq. 8 rule) or a learned-merge "
-        ".json",
+        "recalibration and temporal stage included), error-model, alpha (the paper's Eq. 8 rule) "
+        "or a learned-merge .json",
     )
 
     def __post_init__(self) -> None:
@@ -385,6 +385,9 @@ def _fusion(
     )
     result["timing"]["device"] = config.device
     result["local"]["merge"] = config.merge
+    em = setup.params.local.error_model
+    temporal = getattr(em, "temporal", None)
+    result["local"]["temporal"] = None if temporal is None else temporal.to_dict()
     return result
 
 

@@ -135,6 +135,7 @@ def test_eval_fusion_with_and_without_truth(take: Path, stand_ins: None, tmp_pat
     loc, glo, tim = m["local"], m["global"], m["timing"]
     assert loc["truth"] == "present" and glo["truth"] == "present"
     assert loc["merge"] == "learned"
+    assert loc["temporal"]["bias_tau_s"] > 0  # the shipped merge's temporal stage ran
     # No profile: the rig's defaults, and the report says which.
     src = loc["calibration_source"]
     assert src["segments"] == "population prior (height)" and src["camera_imu"] == "nominal"

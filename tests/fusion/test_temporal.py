@@ -172,6 +172,7 @@ def test_the_learned_merge_file_carries_the_settings(tmp_path: Path) -> None:
     (tmp_path / "bad.json").write_text(json.dumps(record))
     with pytest.raises(ConfigError, match=r"bad\.json.*unknown key.*smoothing"):
         load_learned_merge(tmp_path / "bad.json")
+    assert load_learned_merge().temporal is not None  # the shipped merge has one
 
 
 def test_the_engine_carries_the_bias_into_glove_only_poses() -> None:
