@@ -39,7 +39,8 @@ excerpts of the same two ICVL sequences (:func:`motion_library`), so held-out us
 poses the fit has seen. For each sequence, the merge is refitted (with the learned merge's
 ridges) on the training users' frames of the other one and scored on the held-out users' frames
 of this one (:func:`motion_sequence` tells which sequence a frame plays), beside the paper's α
-rule and the glove as it comes (``novel_motion``).
+rule and the glove as it comes (``novel_motion``; ``merged_temporal``: the refitted merge through
+the learned merge's temporal stage).
 
 Fitting (``--fit DIR... --out PATH``): the learned merge from demo folders of *training* subjects
 (``train-NNNN``, the users the depth network and the base glove were trained on; other names
@@ -716,13 +717,22 @@ def _fit_learned(
     return LearnedMerge(A, M, ("side",), *FIT_RULES), len(truth), n_merge
 
 
-def _merged_mae(learned: LearnedMerge, inp: dict[str, Any], rows: np.ndarray) -> dict[str, float]:
-    """Joint MAE (rad) on ``rows`` of the glove as it comes, recalibrated, and merged."""
+def _merged_mae(
+    learned: LearnedMerge,
+    inp: dict[str, Any],
+    rows: np.ndarray,
+    temporal: TemporalMergeParams | None = None,
+) -> dict[str, float]:
+    """Joint MAE (rad) on ``rows`` of the glove as it comes, recalibrated, and merged frame by
+    frame; with ``temporal`` also ``merged_temporal``, the merge through that temporal stage
+    over the whole take (scored on ``rows``)."""
     recal = {**inp, "glove": learned.recalibrate_glove(inp["glove_raw"])}
-    merged = _fuse(recal, LocalFusionParams(error_model=learned)).angles
+    fused = _fuse(recal, LocalFusionParams(error_model=learned))
+    series = {"glove_raw": inp["glove_raw"], "glove": recal["glove"], "merged": fused.angles}
+    if temporal is not None:
+        series["merged_temporal"] = _through_time(recal, fused, temporal)
     return {
-        k: float(angle_accuracy(v, inp["truth"], rows)["joint_mae_rad"])
-        for k, v in (("glove_raw", inp["glove_raw"]), ("glove", recal["glove"]), ("merged", merged))
+        k: float(angle_accuracy(v, inp["truth"], rows)["joint_mae_rad"]) for k, v in series.items()
     }
 
 
@@ -900,8 +910,10 @@ def novel_motion(
 
     For each ICVL sequence: the learned merge refitted (with ``learned``'s ridges) on the
     training users' frames of the *other* sequences, then scored on the held-out users' frames of
-    this one, with the paper's α rule and the glove as it comes beside it. Joint MAE, rad, and
-    each over the glove as it comes; means over users and sequences. ``library`` replaces
+    this one, with the paper's α rule and the glove as it comes beside it, and (when
+    ``learned`` has one) the refitted merge through ``learned``'s temporal stage
+    (``merged_temporal``). Joint MAE, rad, and each over the glove as it comes; means over
+    users and sequences. ``library`` replaces
     :func:`motion_library` (tests).
     """
     library = motion_library() if library is None else library
@@ -923,7 +935,7 @@ def novel_motion(
             unseen = inp["motion"] == m
             if unseen.sum() < 10:
                 continue
-            mae = _merged_mae(refit, inp, unseen)
+            mae = _merged_mae(refit, inp, unseen, learned.temporal)
             alpha_mae = angle_accuracy(alpha, inp["truth"], unseen)["joint_mae_rad"]
             mae["merged_alpha"] = float(alpha_mae)  # type: ignore[arg-type]
             per.append(mae)

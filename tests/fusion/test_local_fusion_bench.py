@@ -163,7 +163,13 @@ def test_novel_motion_scores_a_merge_on_the_motion_it_left_out(tmp_path: Path) -
     assert report["ridge_per_frame"] == {"recalibration": 1e-4, "merge": 1e-4}
     # Fitted on one motion's offset, the recalibration makes the glove worse on the other.
     assert report["over_glove_raw"]["glove"] > 1.2
-    assert set(report["joint_mae_rad"]) == {"glove_raw", "glove", "merged", "merged_alpha"}
+    assert set(report["joint_mae_rad"]) == {
+        "glove_raw",
+        "glove",
+        "merged",
+        "merged_temporal",  # the fit chose a temporal stage: the refit goes through it too
+        "merged_alpha",
+    }
 
 
 def test_select_temporal_carries_a_per_user_glove_bias_it_can_see(tmp_path: Path) -> None:
