@@ -51,6 +51,7 @@ import numpy as np
 from handctl.body.hand import ANGLE_NAMES, WRIST_NODES
 from handctl.errors import HandctlError, SessionFormatError
 from handctl.fusion.engine import FusedEstimate, FusionEngine, FusionSetup, sort_estimates
+from handctl.geometry.rotations import wrap_angle
 from handctl.perception.ahead import DepthPosesAhead
 from handctl.session.reader import SessionReader
 from handctl.session.topics import (
@@ -115,7 +116,7 @@ class _Timed:
             if hasattr(inner, name):
                 setattr(self, name, self._wrap(getattr(inner, name)))
 
-    def _wrap(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+    def wrap_angle(self, fn: Callable[..., Any]) -> Callable[..., Any]:
         def call(*args: Any, **kwargs: Any) -> Any:
             t0 = time.perf_counter()
             try:
@@ -348,10 +349,6 @@ def _interp(t_query: np.ndarray, t: np.ndarray, values: np.ndarray) -> np.ndarra
     return out
 
 
-def _wrap(x: np.ndarray) -> np.ndarray:
-    return (x + np.pi) % (2.0 * np.pi) - np.pi
-
-
 # -- sections ---------------------------------------------------------------------------------
 
 
@@ -407,7 +404,7 @@ def _local_section(
         frames[name] = acc["frames"]
         keep = valid & np.isfinite(est).all(axis=-1)
         per_angle[name] = (
-            np.mean(np.abs(_wrap(est[keep] - ref[keep])), axis=0).tolist()
+            np.mean(np.abs(wrap_angle(est[keep] - ref[keep])), axis=0).tolist()
             if keep.any()
             else [None] * len(ANGLE_NAMES)
         )

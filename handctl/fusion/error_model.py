@@ -45,6 +45,7 @@ from numpy.typing import ArrayLike
 from handctl.body.hand import ANGLE_NAMES, N_ANGLES
 from handctl.errors import ConfigError, ShapeError
 from handctl.geometry.checks import FloatArray, check_shape
+from handctl.geometry.rotations import wrap_angle
 
 __all__ = [
     "DEFAULT_ALPHA_EDGES",
@@ -62,10 +63,6 @@ DEFAULT_ALPHA_EDGES: tuple[float, ...] = (0.0, 0.3, 0.6, 0.75, 0.85, 0.9, 0.95, 
 _SHIPPED = "default.json"
 # A bin with this many frames has its weight half its own, half the pooled one.
 _PRIOR_FRAMES = 50.0
-
-
-def _wrap(x: FloatArray) -> FloatArray:
-    return (x + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def min_variance_weight(var_glove: ArrayLike, var_depth: ArrayLike, cov: ArrayLike) -> FloatArray:
@@ -235,7 +232,7 @@ class AngleErrorModel:
         w = self.depth_weight(alpha_angle)
         if w.shape != g.shape:
             raise ShapeError(f"alpha_angle must have shape {g.shape}, got {w.shape}")
-        diff = _wrap(d - g)
+        diff = wrap_angle(d - g)
         if self.use_bias:
             # Only the sources' relative bias is removed, through the weighted difference, so
             # that a weight of 0 still gives the glove angle itself (the α = 0 limit).
@@ -468,7 +465,7 @@ def fit_error_model(
         raise ShapeError(f"objective must be 'variance' or 'absolute', got {objective!r}")
     edges = np.asarray(alpha_edges, dtype=np.float64)
     n_bins = edges.size - 1
-    eg, ed = _wrap(g - t), _wrap(d - t)
+    eg, ed = wrap_angle(g - t), wrap_angle(d - t)
     b = np.clip(np.searchsorted(edges, a, side="right") - 1, 0, max(n_bins - 1, 0))
     s = _binned_stats(eg, ed, b, n_bins)
     pooled = _binned_stats(eg, ed, np.zeros_like(b), 1)

@@ -70,6 +70,7 @@ from handctl.body.hand import FINGER_CHAINS, N_ANGLES, N_JOINTS
 from handctl.errors import ConfigError, ShapeError
 from handctl.fusion.temporal import TemporalMergeParams
 from handctl.geometry.checks import FloatArray, check_shape
+from handctl.geometry.rotations import wrap_angle
 
 __all__ = [
     "LEARNED_MERGE_FORMAT",
@@ -96,10 +97,6 @@ N_MERGE_FEATURES = 4 * N_ANGLES + N_CHAIN_FEATURES
 """Rows of :attr:`LearnedMerge.merge_weights`: the angle features, then the chain block."""
 _SHIPPED = "learned_merge.json"
 _EPS_RAD = 0.01
-
-
-def _wrap(x: FloatArray) -> FloatArray:
-    return (x + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def _angles(x: ArrayLike, name: str) -> FloatArray:
@@ -149,7 +146,7 @@ def merge_features(glove: ArrayLike, depth: ArrayLike, alpha_angle: ArrayLike) -
     if not np.isfinite(d[a > 0]).all():
         raise ShapeError("depth angles must be finite where their confidence is above 0")
     d = np.where(a > 0, d, 0.0)
-    return np.concatenate([a * _wrap(d - g), a, a * g, a * a * d], axis=1)
+    return np.concatenate([a * wrap_angle(d - g), a, a * g, a * a * d], axis=1)
 
 
 def chain_disagreement(
@@ -316,7 +313,7 @@ class LearnedMerge:
         corr = _features(g, depth, a, chain) @ self.merge_weights
         corr = np.where(a > 0, np.clip(corr, -MAX_CORRECTION_RAD, MAX_CORRECTION_RAD), 0.0)
         # Checked above: depth is finite wherever a > 0.
-        diff = np.where(a > 0, _wrap(np.where(a > 0, _angles(depth, "depth"), g) - g), 0.0)
+        diff = np.where(a > 0, wrap_angle(np.where(a > 0, _angles(depth, "depth"), g) - g), 0.0)
         with np.errstate(divide="ignore", invalid="ignore"):
             w = np.where(np.abs(diff) > 1e-6, corr / diff, 0.0)
         return g + corr, np.clip(w, 0.0, 1.0)

@@ -94,6 +94,7 @@ from handctl.fusion.learned_merge import (
 )
 from handctl.geometry.alignment import kabsch
 from handctl.geometry.checks import FloatArray, check_rotation_matrix, check_shape
+from handctl.geometry.rotations import wrap_angle
 from handctl.perception.confidence import (
     FINGER_LOW_JOINTS,
     FINGER_MEAN_ALPHA,
@@ -400,10 +401,6 @@ def _ambiguity_batch(alpha: FloatArray) -> tuple[NDArray[np.bool_], NDArray[np.b
     return finger, hand
 
 
-def _wrap(x: FloatArray) -> FloatArray:
-    return (x + np.pi) % (2.0 * np.pi) - np.pi
-
-
 def _bool_rows(x: ArrayLike | None, n: int, width: int | None, name: str) -> NDArray[np.bool_]:
     arr = np.asarray(x, dtype=bool)
     want = (n,) if width is None else (n, width)
@@ -589,7 +586,7 @@ def fuse_local_batch(
         if em is None:
             a_ang = angle_alpha(a_m, prm.angle_alpha)
             w_ang = a_ang
-            th = g[idx] + w_ang * _wrap(th_d - g[idx])
+            th = g[idx] + w_ang * wrap_angle(th_d - g[idx])
         elif isinstance(em, LearnedMerge):
             a_ang = angle_alpha(a_m, em.alpha_reduction)
             d_H = (d_ik - p_m[:, None, :]) @ R_m
@@ -754,7 +751,7 @@ def angle_accuracy(
     dev = np.abs(e.mean(axis=-1) - r.mean(axis=-1))
     return {
         "frames": int(keep.sum()),
-        "joint_mae_rad": float(np.mean(np.abs(_wrap(e - r)))),
+        "joint_mae_rad": float(np.mean(np.abs(wrap_angle(e - r)))),
         "mean_angle_dev_rad": {
             "mean": float(dev.mean()),
             "median": float(np.median(dev)),

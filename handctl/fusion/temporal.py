@@ -37,6 +37,7 @@ from numpy.typing import ArrayLike
 from handctl.body.hand import N_ANGLES
 from handctl.errors import ConfigError, ShapeError
 from handctl.geometry.checks import FloatArray
+from handctl.geometry.rotations import wrap_angle
 
 __all__ = ["TemporalMerge", "TemporalMergeParams", "temporal_merge_batch"]
 
@@ -199,24 +200,24 @@ class TemporalMerge:
         if np.any((a < 0.0) | (a > 1.0)) or not np.isfinite(d[a > 0]).all():
             raise ShapeError("depth_alpha must lie in [0, 1] and depth be finite where it is > 0")
 
-        c = _wrap(m - g)
+        c = wrap_angle(m - g)
         gap = None if self._t_merged_ns is None else (t_ns - self._t_merged_ns) * _NS
         self._t_merged_ns = t_ns
         if self._correction is None or gap is None or gap > prm.restart_gap_s:
             self._correction = c
-        elif prm.smoothing_tau_s > 0:
-            k = 1.0 - math.exp(-gap / prm.smoothing_tau_s)
-            self._correction = self._correction + k * (c - self._correction)
         else:
-            self._correction = c
+            k = 1.0 - math.exp(-gap / prm.smoothing_tau_s) if prm.smoothing_tau_s > 0 else 1.0
+            self._correction = self._correction + k * (c - self._correction)
         out = g + self._correction
 
-        # An exponentially time-weighted mean over the merged frames: old frames' weights decay
-        # with time, seen or not, so a frame after a long occlusion counts for more.
+        # Exponentially time-weighted means over the merged frames: the weights decay with the
+        # time between merged frames, occlusions included, so after a long one the new frames
+        # count for more (against the zero prior too).
         decay = 0.0 if gap is None else math.exp(-gap / prm.bias_tau_s)
-        d0 = np.where(a > 0, d, 0.0)
-        self._bias_merged = decay * self._bias_merged + a * np.where(a > 0, _wrap(d0 - out), 0.0)
-        self._bias_glove = decay * self._bias_glove + a * np.where(a > 0, _wrap(d0 - g), 0.0)
+        seen = a > 0
+        d0 = np.where(seen, d, 0.0)
+        self._bias_merged = decay * self._bias_merged + np.where(seen, a * wrap_angle(d0 - out), 0)
+        self._bias_glove = decay * self._bias_glove + np.where(seen, a * wrap_angle(d0 - g), 0.0)
         self._bias_weight = decay * self._bias_weight + a
         return out + prm.bias_gain * self._bias_mean(self._bias_merged)
 
@@ -226,10 +227,6 @@ def _row(x: ArrayLike, name: str) -> FloatArray:
     if arr.shape != (N_ANGLES,) or not np.isfinite(arr).all():
         raise ShapeError(f"{name} must be finite with shape ({N_ANGLES},), got {arr.shape}")
     return arr
-
-
-def _wrap(x: FloatArray) -> FloatArray:
-    return (x + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def temporal_merge_batch(

@@ -28,7 +28,14 @@ from handctl.geometry.quaternions import (
     rotvec_from_quaternion,
     scipy_from_quaternion,
 )
-from handctl.geometry.rotations import rotation_angle, rotation_x, rotation_y, rotation_z, skew
+from handctl.geometry.rotations import (
+    rotation_angle,
+    rotation_x,
+    rotation_y,
+    rotation_z,
+    skew,
+    wrap_angle,
+)
 
 __all__ = [
     "RigidAlignment",
@@ -59,4 +66,5 @@ __all__ = [
     "rotvec_from_quaternion",
     "scipy_from_quaternion",
     "skew",
+    "wrap_angle",
 ]

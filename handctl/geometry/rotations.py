@@ -1,4 +1,4 @@
-"""Elementary rotation matrices and the geodesic angle between rotations."""
+"""Elementary rotation matrices, the geodesic angle between rotations, angle wrapping."""
 
 from __future__ import annotations
 
@@ -111,3 +111,18 @@ def rotation_angle(R1: ArrayLike, R2: ArrayLike) -> FloatArray:
     )
     sin = np.linalg.norm(vee, axis=-1) / 2.0
     return np.arctan2(sin, cos)
+
+
+def wrap_angle(angle: ArrayLike) -> FloatArray:
+    """Angles wrapped into [-pi, pi).
+
+    Parameters
+    ----------
+    angle : array_like, shape (...), rad
+        NaN stays NaN.
+
+    Returns
+    -------
+    ndarray, same shape, rad
+    """
+    return (np.asarray(angle, dtype=np.float64) + np.pi) % (2.0 * np.pi) - np.pi

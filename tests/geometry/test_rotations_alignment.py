@@ -17,6 +17,7 @@ from handctl.geometry import (
     rotation_y,
     rotation_z,
     skew,
+    wrap_angle,
 )
 
 SEEDS = st.integers(min_value=0, max_value=2**32 - 1)
@@ -60,6 +61,19 @@ def test_rotation_angle_matches_scipy_including_near_pi(seed: int) -> None:
 
 
 @settings(max_examples=30, deadline=None)
+@given(SEEDS)
+def test_wrap_angle_lands_in_one_turn_and_keeps_the_direction(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    x = rng.uniform(-np.pi, np.pi, 50)
+    turns = rng.integers(-5, 6, 50)
+    w = wrap_angle(x + 2.0 * np.pi * turns)
+    assert np.all((w >= -np.pi) & (w < np.pi))
+    np.testing.assert_allclose(np.cos(w), np.cos(x), atol=1e-9)
+    np.testing.assert_allclose(np.sin(w), np.sin(x), atol=1e-9)
+    np.testing.assert_allclose(w, np.where(np.isclose(x, np.pi), -np.pi, x), atol=1e-9)
+    assert np.isnan(wrap_angle(np.nan))
+
+
 @given(SEEDS, st.integers(min_value=3, max_value=40))
 def test_kabsch_recovers_a_random_rigid_transform_exactly(seed: int, n: int) -> None:
     rng = np.random.default_rng(seed)
