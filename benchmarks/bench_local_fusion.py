@@ -493,14 +493,14 @@ def _fuse(inp: dict[str, Any], params: LocalFusionParams, glove: str = "glove") 
 
 
 def _through_time(
-    inp: dict[str, Any], fused: Any, temporal: TemporalMergeParams | None, glove: str = "glove"
+    inp: dict[str, Any], fused: Any, temporal: TemporalMergeParams | None
 ) -> np.ndarray:
     """The merged angles of a take after the temporal stage (as the engine gives them)."""
     if temporal is None:
         return fused.angles
     return temporal_merge_batch(
         inp["track"].log_time_ns - CAMERA_LATENCY_NS,
-        inp[glove],
+        inp["glove"],
         fused.angles,
         fused.depth_angles,
         fused.depth_alpha,
@@ -815,18 +815,18 @@ def select_temporal(inputs: list[dict[str, Any]], ridges: tuple[float, float]) -
         for i in check_users:
             inp = {**inputs[i], "glove": learned.recalibrate_glove(inputs[i]["glove_raw"])}
             fused = _fuse(inp, LocalFusionParams(error_model=learned))
-            takes.append((inp, fused))
-    table = []
+            takes.append((inp, fused, angle_accuracy(inp["glove"], inp["truth"])))
+    table, settings = [], []
     for smoothing, tau, gain in TEMPORAL_GRID:
         prm = TemporalMergeParams(smoothing_tau_s=smoothing, bias_tau_s=tau, bias_gain=gain)
         mae, dev = [], []
-        for inp, fused in takes:
+        for inp, fused, glove in takes:
             merged = angle_accuracy(_through_time(inp, fused, prm), inp["truth"])
-            glove = angle_accuracy(inp["glove"], inp["truth"])
             mae.append(merged["joint_mae_rad"] / glove["joint_mae_rad"])  # type: ignore[operator]
             dev.append(
                 merged["mean_angle_dev_rad"]["mean"] / glove["mean_angle_dev_rad"]["mean"]  # type: ignore[index]
             )
+        settings.append(prm)
         table.append(
             {
                 **prm.to_dict(),
@@ -834,13 +834,11 @@ def select_temporal(inputs: list[dict[str, Any]], ridges: tuple[float, float]) -
                 "merged_over_glove_mean_angle_dev": float(np.mean(dev)),
             }
         )
-    best = min(
-        table,
-        key=lambda r: r["merged_over_glove_joint_mae"] + r["merged_over_glove_mean_angle_dev"],
-    )
-    chosen = TemporalMergeParams.from_dict(
-        {k: best[k] for k in TemporalMergeParams().to_dict()}, "selected temporal settings"
-    )
+    scores = [
+        row["merged_over_glove_joint_mae"] + row["merged_over_glove_mean_angle_dev"]
+        for row in table
+    ]
+    chosen = settings[int(np.argmin(scores))]
     return {"temporal": chosen, "grid": table}
 
 
