@@ -116,7 +116,7 @@ class _Timed:
             if hasattr(inner, name):
                 setattr(self, name, self._wrap(getattr(inner, name)))
 
-    def wrap_angle(self, fn: Callable[..., Any]) -> Callable[..., Any]:
+    def _wrap(self, fn: Callable[..., Any]) -> Callable[..., Any]:
         def call(*args: Any, **kwargs: Any) -> Any:
             t0 = time.perf_counter()
             try:
