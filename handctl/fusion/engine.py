@@ -100,7 +100,7 @@ __all__ = [
 
 ESTIMATE_KINDS: tuple[str, ...] = ("camera", "glove")
 """``camera``: an estimate at a depth frame's capture time (local fusion ran); ``glove``: at a
-glove reading's capture time, glove pose only."""
+glove reading's capture time, glove pose only (plus the temporal stage's bias)."""
 
 _NS = 1_000_000_000
 _IMU_TOPIC_LOCATION: dict[str, str] = {IMU_TOPICS[loc]: loc for loc in LOCATIONS}
@@ -247,7 +247,8 @@ class FusedEstimate:
     p_G : ndarray, shape (3,), m
         The same in the global frame, relative to the neck joint C.
     angles : ndarray, shape (21,), rad
-        Merged H_G angles (the glove's in ``glove`` estimates and glove-only frames).
+        Merged H_G angles (the glove's in ``glove`` estimates and glove-only frames, plus the
+        temporal stage's bias when the learned merge has one).
     joints_Sc : ndarray, shape (23, 3), m
         Merged H_D joints in the camera frame.
     alpha : ndarray, shape (23,)
