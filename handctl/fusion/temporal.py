@@ -112,6 +112,8 @@ class TemporalMergeParams:
 class TemporalMerge:
     """One take's memory of the local fusion (module docstring); fed frames in time order.
 
+    A new take takes a new instance.
+
     Parameters
     ----------
     params : TemporalMergeParams, optional
@@ -123,20 +125,6 @@ class TemporalMerge:
             raise ShapeError(
                 f"params must be TemporalMergeParams, got {type(self._params).__name__}"
             )
-        self.reset()
-
-    @property
-    def params(self) -> TemporalMergeParams:
-        """The settings."""
-        return self._params
-
-    @property
-    def offset(self) -> FloatArray:
-        """(21,) rad: what is added to a glove-only pose now (``bias_gain`` x its running bias)."""
-        return self._params.bias_gain * self._bias_mean(self._bias_glove)
-
-    def reset(self) -> None:
-        """Forget every frame seen (a new take)."""
         self._t_ns: int | None = None
         self._t_merged_ns: int | None = None
         self._correction: FloatArray | None = None
@@ -145,6 +133,11 @@ class TemporalMerge:
         self._bias_merged = np.zeros(N_ANGLES)
         self._bias_glove = np.zeros(N_ANGLES)
         self._bias_weight = np.zeros(N_ANGLES)
+
+    @property
+    def offset(self) -> FloatArray:
+        """(21,) rad: what is added to a glove-only pose now (``bias_gain`` x its running bias)."""
+        return self._params.bias_gain * self._bias_mean(self._bias_glove)
 
     def _bias_mean(self, total: FloatArray) -> FloatArray:
         return total / (self._bias_weight + _BIAS_PRIOR_WEIGHT)
@@ -262,7 +255,7 @@ def temporal_merge_batch(
     d = np.asarray(depth, dtype=np.float64)
     a = np.asarray(depth_alpha, dtype=np.float64)
     mm = np.asarray(is_merged, dtype=bool)
-    n = t.shape[0]
+    n = t.shape[0] if t.ndim == 1 else -1
     if t.shape != (n,) or mm.shape != (n,) or any(x.shape != (n, N_ANGLES) for x in (g, m, d, a)):
         raise ShapeError(
             f"t_ns and is_merged must have shape (N,), the angle arrays (N, {N_ANGLES}); got "
