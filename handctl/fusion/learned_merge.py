@@ -36,8 +36,13 @@ Two linear maps, both fitted on *training* subjects only (written by
   joints (a finger's DIP error follows its PIP's), which a per-angle weight cannot use.
 
 Both are fitted (:func:`fit_glove_recalibration`, then :func:`fit_merge_weights` on the
-recalibrated glove) by least absolute deviations (the evaluation's metric is a mean absolute
-error), smoothed (``sqrt(r^2 + eps^2)``) and ridge-regularised, from the least-squares solution.
+recalibrated glove) by least absolute deviations, smoothed (``sqrt(r^2 + eps^2)``) and
+ridge-regularised, from the least-squares solution. Each frame's loss is the sum of its angles'
+absolute errors (the evaluation's joint MAE) plus ``mean_weight`` times 21 times the absolute
+error of its mean angle (the paper's Table 4 metric): the angles' errors are skewed and
+correlated, so a fit of each angle's median alone leaves the frame's mean angle off by what the
+medians miss of the mean. The shipped merge was fitted with weight 0 (the file's provenance
+says which; ``benchmarks/bench_local_fusion.py`` says why).
 The shipped fit's ridges were chosen on motion it had not seen (``select_ridges`` in the
 benchmark; the values per fitted frame are in the file's provenance): every simulated user's
 fingers play excerpts of the same two ICVL sequences, so a map checked only on held-out users
@@ -411,8 +416,13 @@ class RecalibratedGlove:
         return merge is not None and getattr(model, "kind", None) in merge.glove_kinds
 
 
-def _lad(X: FloatArray, Y: FloatArray, ridge: float) -> FloatArray:
-    """Smoothed least absolute deviations with a ridge term, from the least-squares solution."""
+def _lad(X: FloatArray, Y: FloatArray, ridge: float, mean_weight: float = 0.0) -> FloatArray:
+    """Smoothed least absolute deviations with a ridge term, from the least-squares solution.
+
+    With ``mean_weight`` w > 0 each row's loss also counts ``w * k * |mean(r)|`` (k the number
+    of columns, r the row's residuals): the deviation of the row's mean, weighted like one more
+    set of k residuals at w = 1.
+    """
     from scipy.optimize import minimize
 
     n, p = X.shape
@@ -423,12 +433,22 @@ def _lad(X: FloatArray, Y: FloatArray, ridge: float) -> FloatArray:
         W = w.reshape(shape)
         r = X @ W - Y
         s = np.sqrt(r * r + _EPS_RAD**2)
-        f = s.sum() / n + ridge / n * float((W * W).sum())
-        grad = X.T @ (r / s) / n + 2.0 * ridge / n * W
+        m = r.mean(axis=1)
+        sm = np.sqrt(m * m + _EPS_RAD**2)
+        f = (s.sum() + mean_weight * shape[1] * sm.sum()) / n + ridge / n * float((W * W).sum())
+        dr = r / s + mean_weight * (m / sm)[:, None]
+        grad = X.T @ dr / n + 2.0 * ridge / n * W
         return float(f), grad.ravel()
 
     res = minimize(loss, W0.ravel(), jac=True, method="L-BFGS-B", options={"maxiter": 500})
     return np.asarray(res.x).reshape(shape)
+
+
+def _check_weights(ridge: float, mean_weight: float) -> None:
+    if not ridge > 0:
+        raise ShapeError(f"ridge must be > 0, got {ridge}")
+    if not mean_weight >= 0:
+        raise ShapeError(f"mean_weight must be >= 0, got {mean_weight}")
 
 
 def _fit_rows(*arrays: ArrayLike, names: Sequence[str]) -> list[FloatArray]:
@@ -441,7 +461,9 @@ def _fit_rows(*arrays: ArrayLike, names: Sequence[str]) -> list[FloatArray]:
     return out
 
 
-def fit_glove_recalibration(glove: ArrayLike, truth: ArrayLike, ridge: float = 1.0) -> FloatArray:
+def fit_glove_recalibration(
+    glove: ArrayLike, truth: ArrayLike, ridge: float = 1.0, mean_weight: float = 0.0
+) -> FloatArray:
     """The recalibration ``A`` (22, 21) from training subjects' glove angles and truth.
 
     Parameters
@@ -451,6 +473,8 @@ def fit_glove_recalibration(glove: ArrayLike, truth: ArrayLike, ridge: float = 1
     truth : array_like, shape (N, 21), rad
     ridge : float
         Ridge weight, > 0.
+    mean_weight : float
+        Weight, >= 0, of the frame's mean-angle deviation, as in :func:`fit_merge_weights`.
 
     Returns
     -------
@@ -459,15 +483,14 @@ def fit_glove_recalibration(glove: ArrayLike, truth: ArrayLike, ridge: float = 1
     Raises
     ------
     ShapeError
-        Mismatched shapes, a ridge <= 0, or too few usable frames.
+        Mismatched shapes, a ridge <= 0, a negative ``mean_weight``, or too few usable frames.
     """
     g, t = _fit_rows(glove, truth, names=("glove", "truth"))
-    if not ridge > 0:
-        raise ShapeError(f"ridge must be > 0, got {ridge}")
+    _check_weights(ridge, mean_weight)
     rows = np.isfinite(g).all(axis=1) & np.isfinite(t).all(axis=1)
     if rows.sum() <= 2 * _N_GLOVE_FEATURES:
         raise ShapeError(f"{int(rows.sum())} usable frames; the recalibration needs more")
-    return _lad(_glove_features(g[rows]), t[rows] - g[rows], ridge)
+    return _lad(_glove_features(g[rows]), t[rows] - g[rows], ridge, mean_weight)
 
 
 def fit_merge_weights(
@@ -477,6 +500,7 @@ def fit_merge_weights(
     alpha_angle: ArrayLike,
     chain: ArrayLike,
     ridge: float = 1.0,
+    mean_weight: float = 0.0,
 ) -> FloatArray:
     """The merge ``M`` (129, 21) from training subjects' merged frames.
 
@@ -493,6 +517,11 @@ def fit_merge_weights(
         :func:`chain_disagreement` as the local fusion gives it to the merge.
     ridge : float
         Ridge weight, > 0.
+    mean_weight : float
+        Weight, >= 0, of the frame's mean-angle deviation (the Table 4 metric) beside the sum of
+        its angles' absolute errors: each frame's loss is ``sum_j |e_j| + mean_weight * 21 *
+        |mean_j e_j|``. With skewed, correlated errors, a fit of each angle's median alone
+        leaves the mean angle off by what the medians miss of the mean.
 
     Returns
     -------
@@ -501,20 +530,19 @@ def fit_merge_weights(
     Raises
     ------
     ShapeError
-        Mismatched shapes, bad values (as :func:`merge_features`), a ridge <= 0, or too few
-        frames.
+        Mismatched shapes, bad values (as :func:`merge_features`), a ridge <= 0, a negative
+        ``mean_weight``, or too few frames.
     """
     g, _, t, _ = _fit_rows(
         glove, depth, truth, alpha_angle, names=("glove", "depth", "truth", "alpha_angle")
     )
-    if not ridge > 0:
-        raise ShapeError(f"ridge must be > 0, got {ridge}")
+    _check_weights(ridge, mean_weight)
     if not np.isfinite(t).all():
         raise ShapeError("truth must be finite")
     X = _features(g, depth, alpha_angle, chain)
     if X.shape[0] <= 2 * N_MERGE_FEATURES:
         raise ShapeError(f"{X.shape[0]} frames; the merge needs more")
-    return _lad(X, t - g, ridge)
+    return _lad(X, t - g, ridge, mean_weight)
 
 
 def load_learned_merge(path: str | Path | None = None) -> LearnedMerge:

@@ -108,6 +108,53 @@ def test_the_merge_uses_what_the_chain_offsets_carry() -> None:
         with_chain.merge(g, test["depth"], test["alpha"], _no_chain(len(g) - 1))
 
 
+def _skewed(seed: int, n: int) -> dict[str, np.ndarray]:
+    """A glove whose per-angle error is skewed (exponential, median 0, mean 0.031 rad), depth
+    little use: the frames' mean angle inherits the mean of the error, not its median."""
+    rng = np.random.default_rng(seed)
+    truth = rng.uniform(-0.2, 1.2, (n, N_ANGLES))
+    glove = truth + rng.exponential(0.1, truth.shape) - 0.1 * np.log(2.0)
+    depth = truth + rng.normal(0.0, 0.3, truth.shape)
+    return {"truth": truth, "glove": glove, "depth": depth, "alpha": np.full(truth.shape, 0.8)}
+
+
+def test_the_mean_weight_fits_the_frames_mean_angle_not_only_each_angle() -> None:
+    fit, test = _skewed(0, 2_000), _skewed(1, 2_000)
+    identity = np.zeros((N_ANGLES + 1, N_ANGLES))
+    errors = {}
+    for weight in (0.0, 1.0):
+        M = fit_merge_weights(
+            fit["glove"],
+            fit["depth"],
+            fit["truth"],
+            fit["alpha"],
+            _no_chain(2_000),
+            mean_weight=weight,
+        )
+        merged, _ = LearnedMerge(identity, M).merge(
+            test["glove"], test["depth"], test["alpha"], _no_chain(2_000)
+        )
+        e = merged - test["truth"]
+        errors[weight] = (np.abs(e).mean(), np.abs(e.mean(axis=1)).mean())
+    # Per angle alone the fit keeps each angle's median (0): the frame mean stays 0.031 off.
+    assert errors[0.0][1] > 0.022
+    assert errors[1.0][1] < 0.75 * errors[0.0][1]
+    assert errors[1.0][0] < 1.05 * errors[0.0][0]
+    # The recalibration's fit is the same.
+    recal = {}
+    for weight in (0.0, 1.0):
+        A = fit_glove_recalibration(fit["glove"], fit["truth"], mean_weight=weight)
+        e = LearnedMerge(A, ZERO_MERGE).recalibrate_glove(test["glove"]) - test["truth"]
+        recal[weight] = np.abs(e.mean(axis=1)).mean()
+    assert recal[0.0] > 0.022 and recal[1.0] < 0.75 * recal[0.0]
+    with pytest.raises(ShapeError, match="mean_weight"):
+        fit_glove_recalibration(fit["glove"], fit["truth"], mean_weight=-1)
+    with pytest.raises(ShapeError, match="mean_weight"):
+        fit_merge_weights(
+            fit["glove"], fit["depth"], fit["truth"], fit["alpha"], _no_chain(2_000), mean_weight=-1
+        )
+
+
 def _hand(n: int) -> tuple[HandShape, np.ndarray]:
     shape = default_hand_shape()
     angles = np.tile(np.linspace(0.0, 0.6, N_ANGLES), (n, 1))
