@@ -43,15 +43,29 @@ rule and the glove as it comes (``novel_motion``; ``merged_temporal``: the refit
 the learned merge's temporal stage).
 
 Fitting (``--fit DIR... --out PATH``): the learned merge from demo folders of *training* subjects
-(``train-NNNN``, the users the depth network and the base glove were trained on; other names
-are refused: the no-leak rule): the recalibration on every camera frame, then the merge on the
-merged frames with the recalibrated glove, with the ridges that did best on users and motion
-left out of the fit (:func:`select_ridges`, leave-one-motion-out over the training users; about
-8 minutes on 48 users; ``--ridges RECAL MERGE`` gives them instead), and the temporal stage's
-settings that did best on users left out of the fit (:func:`select_temporal`), written as JSON
-(the shipped one is
-``handctl/fusion/error_models/learned_merge.json``). ``--fit-error-model DIR...`` fits the
+(``train-NNNN``, whose truth may be used; other names are refused: the no-leak rule): the
+recalibration on every camera frame, then the merge on the merged frames with the recalibrated
+glove, with the ridges that did best on users and motion left out of the fit
+(:func:`select_ridges`, leave-one-motion-out over the training users; about 8 minutes on 48
+users; ``--ridges RECAL MERGE`` gives them instead), and the temporal stage's settings that did
+best on users left out of the fit (:func:`select_temporal`), written as JSON (the shipped one is
+``handctl/fusion/error_models/learned_merge.json``). ``--mean-weight W`` adds the frame's
+mean-angle deviation (the Table 4 metric) to both fits' loss (:func:`fit_merge_weights`; default
+0, as the shipped merge was fitted): on training users left out of a fit it lowers that metric
+at no cost in joint MAE, but whether it does on new users depends on the fit users (see the
+next paragraph), so it is not chosen automatically. ``--fit-error-model DIR...`` fits the
 per-angle error model the same way (``handctl/fusion/error_models/default.json``).
+
+Which training users to fit on: the shipped merge is fitted on ``train-0300`` to
+``train-0347``, which are among the depth network's own training subjects (its renders are of
+``train-0000`` to ``train-{n_takes - 1}``, ``data.n_takes`` of its run's config, 480 for the
+shipped network). There its depth is better than on a new user's hand (depth joint-angle MAE
+0.096 rad against 0.103 on six held-out users), so a figure checked on those users' takes
+(``select_temporal``, ``select_ridges``) promises more than held-out users get. A refit on 47
+users the network never saw (``train-0480`` to ``train-0527``) was not better on 24 held-out
+users (merged joint MAE 3 % higher, Table 4 metric 1 % lower, both over the glove as it comes;
+with ``--mean-weight 30``, 3 % higher and 11 % lower), so the shipped merge stays; a rig with
+its own depth network should fit on users it was not trained on.
 
 Depth tracks are cached as ``DIR/test.track.npz``, the glove's angles, truth and the hand shape
 at the camera frames as ``DIR/test.inputs.npz`` (``--no-cache`` recomputes both from the take).
@@ -61,7 +75,8 @@ Prints one JSON object.
 Run: ``python benchmarks/bench_local_fusion.py [--frames N]
 [--session TAKE.mcap --subject NAME [--plot fig8.png] [--seed S]]
 [--demo DIR... [--learned PATH] [--error-model PATH] [--novel-motion TRAIN_DIR...]]
-[--fit DIR... [--ridges RECAL MERGE] --out PATH] [--fit-error-model DIR... --out PATH]``
+[--fit DIR... [--ridges RECAL MERGE] [--mean-weight W] --out PATH]
+[--fit-error-model DIR... --out PATH]``
 """
 
 from __future__ import annotations
@@ -687,15 +702,22 @@ def _label_motion(inputs: list[dict[str, Any]], library: list[np.ndarray]) -> li
 
 
 def _fit_learned(
-    inputs: list[dict[str, Any]], rows: list[np.ndarray], ridge_recal: float, ridge_merge: float
+    inputs: list[dict[str, Any]],
+    rows: list[np.ndarray],
+    ridge_recal: float,
+    ridge_merge: float,
+    mean_weight: float = 0.0,
 ) -> tuple[LearnedMerge, int, int]:
-    """The learned merge fitted on the given frames of each input; ridges are per fitted frame.
+    """The learned merge fitted on the given frames of each input; ridges are per fitted frame,
+    ``mean_weight`` is both fits' (:func:`fit_merge_weights`).
 
     Returns the merge and the numbers of frames the recalibration and the merge were fitted on.
     """
     g_raw = np.concatenate([inp["glove_raw"][r] for inp, r in zip(inputs, rows, strict=True)])
     truth = np.concatenate([inp["truth"][r] for inp, r in zip(inputs, rows, strict=True)])
-    A = fit_glove_recalibration(g_raw, truth, ridge=ridge_recal * len(truth))
+    A = fit_glove_recalibration(
+        g_raw, truth, ridge=ridge_recal * len(truth), mean_weight=mean_weight
+    )
     # The merge is fitted on what the engine gives it: the recalibrated glove, the depth angles
     # on the bases merged with it, the per-angle α and the chain offsets it passes on.
     stage = LearnedMerge(A, np.zeros((N_MERGE_FEATURES, N_ANGLES)), ("side",), *FIT_RULES)
@@ -713,26 +735,29 @@ def _fit_learned(
     M = fit_merge_weights(
         *(np.concatenate(x) for x in (glove, depth, ref, alpha, chain)),
         ridge=ridge_merge * n_merge,
+        mean_weight=mean_weight,
     )
     return LearnedMerge(A, M, ("side",), *FIT_RULES), len(truth), n_merge
 
 
-def _merged_mae(
+def _merged_accuracy(
     learned: LearnedMerge,
     inp: dict[str, Any],
     rows: np.ndarray,
     temporal: TemporalMergeParams | None = None,
-) -> dict[str, float]:
-    """Joint MAE (rad) on ``rows`` of the glove as it comes, recalibrated, and merged frame by
-    frame; with ``temporal`` also ``merged_temporal``, the merge through that temporal stage
-    over the whole take (scored on ``rows``)."""
+) -> dict[str, dict[str, float]]:
+    """Joint MAE and Table 4 mean (rad) on ``rows`` of the glove as it comes, recalibrated, and
+    merged frame by frame; with ``temporal`` also ``merged_temporal``, the merge through that
+    temporal stage over the whole take (scored on ``rows``). ``{metric: {series: value}}``."""
     recal = {**inp, "glove": learned.recalibrate_glove(inp["glove_raw"])}
     fused = _fuse(recal, LocalFusionParams(error_model=learned))
     series = {"glove_raw": inp["glove_raw"], "glove": recal["glove"], "merged": fused.angles}
     if temporal is not None:
         series["merged_temporal"] = _through_time(recal, fused, temporal)
+    acc = {k: angle_accuracy(v, inp["truth"], rows) for k, v in series.items()}
     return {
-        k: float(angle_accuracy(v, inp["truth"], rows)["joint_mae_rad"]) for k, v in series.items()
+        "joint_mae_rad": {k: float(a["joint_mae_rad"]) for k, a in acc.items()},  # type: ignore[arg-type]
+        "mean_angle_dev_rad": {k: float(a["mean_angle_dev_rad"]["mean"]) for k, a in acc.items()},  # type: ignore[index]
     }
 
 
@@ -779,7 +804,7 @@ def select_ridges(inputs: list[dict[str, Any]]) -> dict[str, Any]:
                     unseen = (inp["motion"] >= 0) & (inp["motion"] != motion)
                     if unseen.sum() < 10:
                         continue
-                    mae = _merged_mae(learned, inp, unseen)
+                    mae = _merged_accuracy(learned, inp, unseen)["joint_mae_rad"]
                     ratios.append(mae["merged"] / mae["glove_raw"])
                     recal.append(mae["glove"] / mae["glove_raw"])
             table.append(
@@ -794,14 +819,16 @@ def select_ridges(inputs: list[dict[str, Any]]) -> dict[str, Any]:
     return {"ridge_recal": best["ridge_recal"], "ridge_merge": best["ridge_merge"], "grid": table}
 
 
-def select_temporal(inputs: list[dict[str, Any]], ridges: tuple[float, float]) -> dict[str, Any]:
+def select_temporal(
+    inputs: list[dict[str, Any]], ridges: tuple[float, float], mean_weight: float = 0.0
+) -> dict[str, Any]:
     """The temporal stage's settings that do best on users the merge was not fitted on.
 
-    The merge (at ``ridges``) is fitted on every other training user and the settings of
-    :data:`TEMPORAL_GRID` are tried on the takes of the rest, and the other way round; each
-    setting is scored by the mean over those users of merged / recalibrated glove, joint MAE
-    plus the Table 4 metric (the two figures issue 6 asks of the merge). Users, not motion,
-    are held out: the stage works on what persists within one user's take.
+    The merge (at ``ridges`` and ``mean_weight``) is fitted on every other training user and
+    the settings of :data:`TEMPORAL_GRID` are tried on the takes of the rest, and the other way
+    round; each setting is scored by the mean over those users of merged / recalibrated glove,
+    joint MAE plus the Table 4 metric (the two figures issue 6 asks of the merge). Users, not
+    motion, are held out: the stage works on what persists within one user's take.
     """
     halves = [[i for i in range(len(inputs)) if i % 2 == h] for h in (0, 1)]
     if len(halves[1]) < 2:
@@ -811,7 +838,7 @@ def select_temporal(inputs: list[dict[str, Any]], ridges: tuple[float, float]) -
         rows = [
             np.full(len(inp["truth"]), i in fit_users, dtype=bool) for i, inp in enumerate(inputs)
         ]
-        learned, _, _ = _fit_learned(inputs, rows, *ridges)
+        learned, _, _ = _fit_learned(inputs, rows, *ridges, mean_weight=mean_weight)
         for i in check_users:
             inp = {**inputs[i], "glove": learned.recalibrate_glove(inputs[i]["glove_raw"])}
             fused = _fuse(inp, LocalFusionParams(error_model=learned))
@@ -849,12 +876,14 @@ def fit_learned_from_demos(
     ridges: tuple[float, float] | None = None,
     library: list[np.ndarray] | None = None,
     temporal: TemporalMergeParams | None = None,
+    mean_weight: float = 0.0,
 ) -> dict[str, Any]:
     """Fit the learned merge on training subjects' demo folders and write it (module docstring).
 
     ``ridges`` (recalibration, merge; per fitted frame) skips the selection
     (:func:`select_ridges`), ``temporal`` the temporal stage's (:func:`select_temporal`);
-    ``library`` replaces :func:`motion_library` (tests).
+    ``mean_weight`` is both fits' (:func:`fit_merge_weights`); ``library`` replaces
+    :func:`motion_library` (tests).
     """
     inputs = _training_inputs(folders, cache)
     if ridges is None:
@@ -864,7 +893,7 @@ def fit_learned_from_demos(
     else:
         selection = {"ridge_recal": ridges[0], "ridge_merge": ridges[1], "grid": "given"}
     every = [np.ones(len(inp["truth"]), bool) for inp in inputs]
-    stage, n_recal, n_merge = _fit_learned(inputs, every, *ridges)
+    stage, n_recal, n_merge = _fit_learned(inputs, every, *ridges, mean_weight=mean_weight)
     prov = _fit_provenance(
         inputs,
         "benchmarks/bench_local_fusion.py --fit",
@@ -873,13 +902,14 @@ def fit_learned_from_demos(
     prov["frames"] = n_recal
     prov["merge_frames"] = n_merge
     prov["ridge_per_frame"] = {"recalibration": ridges[0], "merge": ridges[1]}
+    prov["mean_weight"] = mean_weight
     prov["ridge_selection"] = (
         "leave-one-motion-out over training users (select_ridges)"
         if selection["grid"] != "given"
         else "given (--ridges)"
     )
     if temporal is None:
-        picked = select_temporal(inputs, ridges)
+        picked = select_temporal(inputs, ridges, mean_weight)
         temporal, temporal_grid = picked["temporal"], picked["grid"]
         prov["temporal_selection"] = "two halves of the training users (select_temporal)"
     else:
@@ -892,6 +922,7 @@ def fit_learned_from_demos(
         "subjects": prov["subjects"],
         "merge_frames": n_merge,
         "ridge_selection": selection,
+        "mean_weight": mean_weight,
         "temporal": temporal.to_dict(),
         "temporal_selection": temporal_grid,
     }
@@ -906,13 +937,13 @@ def novel_motion(
 ) -> dict[str, Any]:
     """The held-out users' figures on motion the merge was not fitted on.
 
-    For each ICVL sequence: the learned merge refitted (with ``learned``'s ridges) on the
-    training users' frames of the *other* sequences, then scored on the held-out users' frames of
-    this one, with the paper's α rule and the glove as it comes beside it, and (when
-    ``learned`` has one) the refitted merge through ``learned``'s temporal stage
-    (``merged_temporal``). Joint MAE, rad, and each over the glove as it comes; means over
-    users and sequences. ``library`` replaces
-    :func:`motion_library` (tests).
+    For each ICVL sequence: the learned merge refitted (with ``learned``'s ridges and mean
+    weight) on the training users' frames of the *other* sequences, then scored on the held-out
+    users' frames of this one, with the paper's α rule and the glove as it comes beside it, and
+    (when ``learned`` has one) the refitted merge through ``learned``'s temporal stage
+    (``merged_temporal``). Joint MAE and the Table 4 mean, rad, and each over the glove as it
+    comes (``over_glove_raw``, ``mean_angle_dev_over_glove_raw``); means over users and
+    sequences. ``library`` replaces :func:`motion_library` (tests).
     """
     library = motion_library() if library is None else library
     inputs = _label_motion(_training_inputs(train_folders, cache), library)
@@ -922,26 +953,41 @@ def novel_motion(
         "recalibration": 1.0 / float(prov.get("frames", 1)),
         "merge": 1.0 / float(prov.get("merge_frames", 1)),
     }
+    # Files fitted before the mean-angle term had none.
+    mean_weight = float(prov.get("mean_weight", 0.0))
     tests = _label_motion([demo_inputs(folder, cache) for folder in held_out], library)
     # The α rule is fitted on nothing: one fusion per held-out user serves every sequence.
     alpha_rule = [_fuse(inp, LocalFusionParams(), "glove_raw").angles for inp in tests]
     per = []
     for m in range(len(library)):
         rows = [(inp["motion"] >= 0) & (inp["motion"] != m) for inp in inputs]
-        refit, _, _ = _fit_learned(inputs, rows, ridge["recalibration"], ridge["merge"])
+        refit, _, _ = _fit_learned(
+            inputs, rows, ridge["recalibration"], ridge["merge"], mean_weight
+        )
         for inp, alpha in zip(tests, alpha_rule, strict=True):
             unseen = inp["motion"] == m
             if unseen.sum() < 10:
                 continue
-            mae = _merged_mae(refit, inp, unseen, learned.temporal)
-            alpha_mae = angle_accuracy(alpha, inp["truth"], unseen)["joint_mae_rad"]
-            mae["merged_alpha"] = float(alpha_mae)  # type: ignore[arg-type]
-            per.append(mae)
-    mean = {k: float(np.mean([p[k] for p in per])) for k in per[0]}
-    over = {
-        k: float(np.mean([p[k] / p["glove_raw"] for p in per])) for k in per[0] if k != "glove_raw"
-    }
-    return {"ridge_per_frame": ridge, "joint_mae_rad": mean, "over_glove_raw": over}
+            acc = _merged_accuracy(refit, inp, unseen, learned.temporal)
+            alpha_acc = angle_accuracy(alpha, inp["truth"], unseen)
+            acc["joint_mae_rad"]["merged_alpha"] = float(alpha_acc["joint_mae_rad"])  # type: ignore[arg-type]
+            acc["mean_angle_dev_rad"]["merged_alpha"] = float(
+                alpha_acc["mean_angle_dev_rad"]["mean"]  # type: ignore[index]
+            )
+            per.append(acc)
+    out: dict[str, Any] = {"ridge_per_frame": ridge, "mean_weight": mean_weight}
+    for metric, ratio in (
+        ("joint_mae_rad", "over_glove_raw"),
+        ("mean_angle_dev_rad", "mean_angle_dev_over_glove_raw"),
+    ):
+        values = [p[metric] for p in per]
+        out[metric] = {k: float(np.mean([v[k] for v in values])) for k in values[0]}
+        out[ratio] = {
+            k: float(np.mean([v[k] / v["glove_raw"] for v in values]))
+            for k in values[0]
+            if k != "glove_raw"
+        }
+    return out
 
 
 def fit_from_demos(folders: list[Path], out: Path, cache: bool) -> dict[str, Any]:
@@ -1009,6 +1055,14 @@ def main() -> None:
         metavar=("RECAL", "MERGE"),
         help="with --fit: these ridges per fitted frame instead of selecting them",
     )
+    ap.add_argument(
+        "--mean-weight",
+        type=float,
+        metavar="W",
+        default=0.0,
+        help="with --fit: weight of the frame's mean-angle deviation in both fits' loss "
+        "(default 0)",
+    )
     ap.add_argument("--out", type=Path, help="where --fit / --fit-error-model write (JSON)")
     ap.add_argument("--no-cache", action="store_true", help="recompute the depth tracks")
     args = ap.parse_args()
@@ -1017,7 +1071,9 @@ def main() -> None:
             ap.error("--fit / --fit-error-model need --out")
         if args.fit:
             ridges = None if args.ridges is None else (args.ridges[0], args.ridges[1])
-            fitted = fit_learned_from_demos(args.fit, args.out, not args.no_cache, ridges)
+            fitted = fit_learned_from_demos(
+                args.fit, args.out, not args.no_cache, ridges, mean_weight=args.mean_weight
+            )
         else:
             fitted = fit_from_demos(args.fit_error_model, args.out, not args.no_cache)
         print(json.dumps(_round(fitted), indent=2))

@@ -79,11 +79,14 @@ def test_fit_on_training_folders_and_score_a_held_out_one(tmp_path: Path) -> Non
     # Three users are too few to select the temporal stage on halves of them: it is given, and
     # off (this glove's error is white noise, which no smoothing across frames can follow).
     off = TemporalMergeParams(smoothing_tau_s=0.0, bias_gain=0.0)
-    fitted = bench.fit_learned_from_demos(train, out, cache=True, ridges=(1e-4, 1e-4), temporal=off)
+    fitted = bench.fit_learned_from_demos(
+        train, out, cache=True, ridges=(1e-4, 1e-4), temporal=off, mean_weight=1.0
+    )
     assert fitted["subjects"] == ["train-9900", "train-9901", "train-9902"]
     learned = load_learned_merge(out)
     assert learned.provenance["merge_frames"] == fitted["merge_frames"] > 400
     assert learned.provenance["ridge_per_frame"] == {"recalibration": 1e-4, "merge": 1e-4}
+    assert learned.provenance["mean_weight"] == fitted["mean_weight"] == 1.0
 
     held_out = _folder(tmp_path, "eval-9900", 10)
     report = bench.demo_accuracy([held_out], learned, bench.load_error_model(), cache=True)
@@ -139,7 +142,7 @@ def test_select_ridges_holds_out_motion_not_just_users(
     # The control: on held-out users of the motion it was fitted on, the weak ridge is right.
     rows = [(inp["motion"] == 0) & (i % 2 == 0) for i, inp in enumerate(inputs)]
     fit, _, _ = bench._fit_learned(inputs, rows, 1e-4, 1e-4)
-    same = bench._merged_mae(fit, inputs[1], inputs[1]["motion"] == 0)
+    same = bench._merged_accuracy(fit, inputs[1], inputs[1]["motion"] == 0)["joint_mae_rad"]
     assert same["glove"] < 0.5 * same["glove_raw"]
 
     out = tmp_path / "learned.json"
@@ -157,10 +160,12 @@ def test_novel_motion_scores_a_merge_on_the_motion_it_left_out(tmp_path: Path) -
 
     train, held_out = folders("train", range(4)), folders("eval", range(10, 12))
     out = tmp_path / "learned.json"
-    bench.fit_learned_from_demos(train, out, cache=True, ridges=(1e-4, 1e-4))
+    bench.fit_learned_from_demos(train, out, cache=True, ridges=(1e-4, 1e-4), mean_weight=1.0)
     learned = load_learned_merge(out)
     report = bench.novel_motion(train, held_out, learned, cache=True, library=_motions(150))
     assert report["ridge_per_frame"] == {"recalibration": 1e-4, "merge": 1e-4}
+    assert report["mean_weight"] == 1.0  # the refits use the learned merge's
+    assert set(report["mean_angle_dev_rad"]) == set(report["joint_mae_rad"])
     # Fitted on one motion's offset, the recalibration makes the glove worse on the other.
     assert report["over_glove_raw"]["glove"] > 1.2
     assert set(report["joint_mae_rad"]) == {
