@@ -41,7 +41,7 @@ from handctl.geometry.rotations import wrap_angle
 
 __all__ = ["TemporalMerge", "TemporalMergeParams", "temporal_merge_batch"]
 
-_NS = 1e-9
+_S_PER_NS = 1e-9
 _BIAS_PRIOR_WEIGHT = 10.0
 """The running biases start from zero with the weight of ten fully confident frames, so that
 the first frames' depth noise is not carried whole into every pose (and a long take's mean is
@@ -194,7 +194,7 @@ class TemporalMerge:
             raise ShapeError("depth_alpha must lie in [0, 1] and depth be finite where it is > 0")
 
         c = wrap_angle(m - g)
-        gap = None if self._t_merged_ns is None else (t_ns - self._t_merged_ns) * _NS
+        gap = None if self._t_merged_ns is None else (t_ns - self._t_merged_ns) * _S_PER_NS
         self._t_merged_ns = t_ns
         if self._correction is None or gap is None or gap > prm.restart_gap_s:
             self._correction = c
@@ -207,10 +207,10 @@ class TemporalMerge:
         # time between merged frames, occlusions included, so after a long one the new frames
         # count for more (against the zero prior too).
         decay = 0.0 if gap is None else math.exp(-gap / prm.bias_tau_s)
-        seen = a > 0
-        d0 = np.where(seen, d, 0.0)
-        self._bias_merged = decay * self._bias_merged + np.where(seen, a * wrap_angle(d0 - out), 0)
-        self._bias_glove = decay * self._bias_glove + np.where(seen, a * wrap_angle(d0 - g), 0.0)
+        # An angle without confidence adds nothing (a = 0); its depth may be NaN.
+        d0 = np.where(a > 0, d, 0.0)
+        self._bias_merged = decay * self._bias_merged + a * wrap_angle(d0 - out)
+        self._bias_glove = decay * self._bias_glove + a * wrap_angle(d0 - g)
         self._bias_weight = decay * self._bias_weight + a
         return out + prm.bias_gain * self._bias_mean(self._bias_merged)
 
