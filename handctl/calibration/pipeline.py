@@ -244,13 +244,8 @@ def _run_camera_imu(ctx: _Context, *, min_views: int) -> tuple[dict[str, Any], s
 def _run_segments(
     ctx: _Context, mixed: bool, *, max_updates: int
 ) -> tuple[dict[str, Any], str, dict[str, np.ndarray]]:
-    from handctl.calibration.mount_refine import refine_mounts
-    from handctl.calibration.segments import (
-        SegmentMeasurements,
-        calibrate_segments,
-        prior_from_session,
-        segment_measurements,
-    )
+    from handctl.calibration.segments import prior_from_session
+    from handctl.calibration.segments_refined import SegmentTake, calibrate_segments_refined
     from handctl.calibration.streams import trunk_rotation
 
     try:
@@ -260,37 +255,19 @@ def _run_segments(
             f"segments need the IMU mountings and camera rotation: {exc}"
         ) from None
     paths = ctx.body_sessions("segments", mixed=mixed)
-    parts: list[SegmentMeasurements] = []
-    lags: dict[str, float] = {}
-    inputs: list[tuple[SegmentMeasurements, Any, np.ndarray]] = []
-    for path in paths:
-        imus = ctx.imus(path, "the segment filter")
-        R_G_Bt = trunk_rotation(path)
-        m = segment_measurements(ctx.track(path), imus, npose.R_B_S, cam.R_Sh_Sc, R_G_Bt)
-        lags[path.name] = float(m.lag_s)
-        parts.append(m)
-        inputs.append((m, imus, R_G_Bt))
-    meas = (
-        parts[0]
-        if len(parts) == 1
-        else SegmentMeasurements(
-            np.concatenate([m.t_ns for m in parts]),
-            np.concatenate([m.z_Sc for m in parts]),
-            np.concatenate([m.H for m in parts]),
-            np.concatenate([m.alpha_wrist for m in parts]),
-            parts[0].lag_s,
-            {k: sum(m.counts.get(k, 0) for m in parts) for k in parts[0].counts},
-        )
-    )
+    takes = [
+        SegmentTake(ctx.track(path), ctx.imus(path, "the segment filter"), trunk_rotation(path))
+        for path in paths
+    ]
     prior = prior_from_session(paths[0])
-    result = calibrate_segments(meas, prior, max_updates=max_updates)
     # Beyond the paper: refine lengths, arm/head mountings and the IMUs' relative headings
     # jointly on the same wrist measurements (the take with the most of them), started from
     # the filter; this removes the N-pose deviation the camera can observe.
-    m_best, imus_best, R_G_Bt_best = max(inputs, key=lambda item: len(item[0]))
-    refined = refine_mounts(
-        m_best, imus_best, npose.R_B_S, cam.R_Sh_Sc, R_G_Bt_best, result.lengths, prior
+    step = calibrate_segments_refined(
+        takes, npose.R_B_S, cam.R_Sh_Sc, prior, max_updates=max_updates
     )
+    result, refined = step.filter, step.refinement
+    lags = {path.name: float(m.lag_s) for path, m in zip(paths, step.measurements, strict=True)}
     ctx.results["segments"] = result
     ctx.results["refinement"] = refined
     table = result.to_dict()
@@ -298,6 +275,7 @@ def _run_segments(
     table["history_file"] = HISTORY_FILE
     table["lag_s_by_session"] = lags
     table["refined"] = refinement_table(refined)
+    table["refined_first"] = step.refined_first
     table["provenance"] = provenance(paths)
     hist = {
         "updates": np.asarray(history["updates"]),
@@ -312,6 +290,11 @@ def _run_segments(
         f"{result.n_updates} filter updates (lag {1e3 * result.lag_s:.0f} ms), refined with the "
         f"mountings: {mm} mm"
     )
+    if step.refined_first:
+        line += (
+            " (the N-pose mountings were too far off for the filter's gate: it ran with "
+            "mountings refined from the prior)"
+        )
     return table, line, hist
 
 
