@@ -46,26 +46,29 @@ Fitting (``--fit DIR... --out PATH``): the learned merge from demo folders of *t
 (``train-NNNN``, whose truth may be used; other names are refused: the no-leak rule): the
 recalibration on every camera frame, then the merge on the merged frames with the recalibrated
 glove, with the ridges that did best on users and motion left out of the fit
-(:func:`select_ridges`, leave-one-motion-out over the training users; about 8 minutes on 48
-users; ``--ridges RECAL MERGE`` gives them instead), and the temporal stage's settings that did
-best on users left out of the fit (:func:`select_temporal`), written as JSON (the shipped one is
-``handctl/fusion/error_models/learned_merge.json``). ``--mean-weight W`` adds the frame's
-mean-angle deviation (the Table 4 metric) to both fits' loss (:func:`fit_merge_weights`; default
-0, as the shipped merge was fitted): on training users left out of a fit it lowers that metric
-at no cost in joint MAE, but whether it does on new users depends on the fit users (see the
-next paragraph), so it is not chosen automatically. ``--fit-error-model DIR...`` fits the
-per-angle error model the same way (``handctl/fusion/error_models/default.json``).
+(:func:`select_ridges`, leave-one-motion-out over the training users; ``--ridges RECAL MERGE``
+gives them instead), and the merge's mean weight (the frame's mean-angle deviation, the Table 4
+metric, in the merge's loss; :func:`fit_merge_weights`) that did best on users and on motion left
+out of the fit, with the temporal stage's settings that did best with it on users left out
+(:func:`select_settings`; ``--mean-weight W`` fixes the weight), written as JSON (the shipped one
+is ``handctl/fusion/error_models/learned_merge.json``; on 47 users and two cores the fit takes
+about half an hour with every selection, 10 minutes with ``--ridges``). ``--fit-error-model
+DIR...`` fits the per-angle error model the same way
+(``handctl/fusion/error_models/default.json``).
 
-Which training users to fit on: the shipped merge is fitted on ``train-0300`` to
-``train-0347``, which are among the depth network's own training subjects (its renders are of
-``train-0000`` to ``train-{n_takes - 1}``, ``data.n_takes`` of its run's config, 480 for the
-shipped network). There its depth is better than on a new user's hand (depth joint-angle MAE
-0.096 rad against 0.103 on six held-out users), so a figure checked on those users' takes
-(``select_temporal``, ``select_ridges``) promises more than held-out users get. A refit on 47
-users the network never saw (``train-0480`` to ``train-0527``) was not better on 24 held-out
-users (merged joint MAE 3 % higher, Table 4 metric 1 % lower, both over the glove as it comes;
-with ``--mean-weight 30``, 3 % higher and 11 % lower), so the shipped merge stays; a rig with
-its own depth network should fit on users it was not trained on.
+Which training users: not the depth network's own. Its renders are of ``train-0000`` to
+``train-{n_takes - 1}`` (:func:`depth_training_subjects`; 480 for the shipped network), and on
+those hands its depth is better than on a new user's (depth joint-angle MAE 0.096 rad on
+``train-0300`` to ``train-0347`` against 0.103 on six held-out users). A merge fitted there trusts
+depth too much and every selection checked there promises more than new users get, so ``--fit`` and
+``--fit-error-model`` refuse them (the shipped per-angle error model, which the engine no longer
+uses by default, was fitted on 12 of them before this rule). The shipped merge was fitted on
+``train-0480`` to ``train-0527`` (without ``train-0503``, whose calibration failed then), with
+everything selected as above (ridges 0.2 and 0.03, mean weight 3, temporal 0.03 s / 10 s / 0.5). On
+24 held-out users, over the better of depth and the recalibrated glove (joint MAE, Table 4): 0.843x
+and 0.824x, where the previous merge, fitted and selected on ``train-0300`` to ``train-0347``, gave
+0.829x and 0.870x. Over the glove as it comes: merged joint MAE 0.758x (previously 0.755x), Table 4
+0.685x (0.737x); the recalibrated glove 0.900x (0.910x) and 0.831x (0.846x).
 
 Depth tracks are cached as ``DIR/test.track.npz``, the glove's angles, truth and the hand shape
 at the camera frames as ``DIR/test.inputs.npz`` (``--no-cache`` recomputes both from the take).
@@ -136,7 +139,9 @@ RIDGE_GRID_MERGE = (1e-4, 0.003, 0.03, 0.1)
 # for ("mean", "alpha"). With v5 (ridges 0.2 / 0.03): 0.870x, 0.850x, 0.864x for ("mean",
 # "glove"), 0.835x for ("mean", "alpha").
 FIT_RULES: tuple[Literal["min", "mean", "product"], Literal["glove", "alpha"]] = ("mean", "alpha")
-# Temporal settings tried by select_temporal: (smoothing_tau_s, bias_tau_s, bias_gain).
+# Mean weights of the merge's fit tried by select_settings (fit_merge_weights' mean_weight).
+MEAN_WEIGHT_GRID = (0.0, 3.0, 10.0, 30.0)
+# Temporal settings tried by select_settings: (smoothing_tau_s, bias_tau_s, bias_gain).
 TEMPORAL_GRID = tuple(
     (smoothing, tau, gain)
     for smoothing in (0.0, 0.02, 0.03, 0.05)
@@ -619,7 +624,30 @@ def demo_accuracy(
     }
 
 
+def depth_training_subjects(weights: Path | None = None) -> frozenset[str]:
+    """The subjects whose hands the depth network's training renders show.
+
+    Read from the weights' sidecar (``train_config.data``; the shipped network's by default).
+    Only the last training run is recorded there; every earlier run of the shipped chain
+    (``runs/depth/*``, each started from the one before) rendered fewer or the same subjects.
+    Empty when the sidecar does not say.
+    """
+    from handctl.perception.dataset import DataConfig, rendered_subjects
+    from handctl.perception.estimator import DEFAULT_WEIGHTS
+
+    sidecar = (DEFAULT_WEIGHTS if weights is None else weights).with_suffix(".json")
+    data = json.loads(sidecar.read_text()).get("train_config", {}).get("data", {})
+    if "subject_prefix" not in data or "n_takes" not in data:
+        return frozenset()
+    config = DataConfig(subject_prefix=data["subject_prefix"], n_takes=int(data["n_takes"]))
+    return rendered_subjects(config)
+
+
 def _training_inputs(folders: list[Path], cache: bool) -> list[dict[str, Any]]:
+    """The inputs of training users' demo folders; refuses subjects that are not training
+    subjects (the no-leak rule) and those the depth network was trained on (module docstring,
+    "Which training users")."""
+    seen = depth_training_subjects()
     inputs = []
     for folder in folders:
         inp = demo_inputs(folder, cache)
@@ -627,6 +655,13 @@ def _training_inputs(folders: list[Path], cache: bool) -> list[dict[str, Any]]:
             raise SystemExit(
                 f"{folder}: subject {inp['subject']!r} is not a training subject "
                 f"({TRAINING_PREFIX}NNNN); its truth may not be used for fitting"
+            )
+        if inp["subject"] in seen:
+            raise SystemExit(
+                f"{folder}: the depth network was trained on renders of {inp['subject']!r} "
+                f"(its {len(seen)} training subjects: handctl/perception/weights/"
+                "depth_pose.json, train_config.data); its depth there is better than a new "
+                "user's, so a fit on it would trust depth too much: fit on other subjects"
             )
         inputs.append(inp)
     return inputs
@@ -709,15 +744,14 @@ def _fit_learned(
     mean_weight: float = 0.0,
 ) -> tuple[LearnedMerge, int, int]:
     """The learned merge fitted on the given frames of each input; ridges are per fitted frame,
-    ``mean_weight`` is both fits' (:func:`fit_merge_weights`).
+    ``mean_weight`` is the merge's (:func:`fit_merge_weights`; the recalibration is fitted on
+    each angle's error alone: it is the glove the engine gives whenever depth has no pose).
 
     Returns the merge and the numbers of frames the recalibration and the merge were fitted on.
     """
     g_raw = np.concatenate([inp["glove_raw"][r] for inp, r in zip(inputs, rows, strict=True)])
     truth = np.concatenate([inp["truth"][r] for inp, r in zip(inputs, rows, strict=True)])
-    A = fit_glove_recalibration(
-        g_raw, truth, ridge=ridge_recal * len(truth), mean_weight=mean_weight
-    )
+    A = fit_glove_recalibration(g_raw, truth, ridge=ridge_recal * len(truth))
     # The merge is fitted on what the engine gives it: the recalibrated glove, the depth angles
     # on the bases merged with it, the per-angle α and the chain offsets it passes on.
     stage = LearnedMerge(A, np.zeros((N_MERGE_FEATURES, N_ANGLES)), ("side",), *FIT_RULES)
@@ -786,8 +820,11 @@ def select_ridges(inputs: list[dict[str, Any]]) -> dict[str, Any]:
 
     Every input needs ``motion`` (:func:`motion_sequence`). For each pair of ridges in
     :data:`RIDGE_GRID_RECAL` x :data:`RIDGE_GRID_MERGE`, the merge is fitted on each fold of
-    :func:`_motion_folds` and scored by the merged joint MAE over the glove's as it comes, on the
-    check users' frames of the motions the fold did not fit; the pair with the lowest mean wins.
+    :func:`_motion_folds` and scored on the check users' frames of the motions the fold did not
+    fit by the merged joint MAE plus the recalibrated glove's, each over the glove's as it
+    comes; the pair with the lowest mean wins. The glove counts because it is the engine's
+    output whenever depth has no pose (out of view, occluded): where two pairs merge alike, the
+    one with the better glove is the better tracker.
     Held-out motion, not just held-out users, because every simulated user plays the same few
     ICVL sequences: a fit checked on the same poses rewards memorising them (a recalibration
     that helps there makes the glove worse on the other sequence).
@@ -815,58 +852,115 @@ def select_ridges(inputs: list[dict[str, Any]]) -> dict[str, Any]:
                     "recal_over_glove_raw": float(np.mean(recal)),
                 }
             )
-    best = min(table, key=lambda r: r["merged_over_glove_raw"])
+    best = min(table, key=lambda r: r["merged_over_glove_raw"] + r["recal_over_glove_raw"])
     return {"ridge_recal": best["ridge_recal"], "ridge_merge": best["ridge_merge"], "grid": table}
 
 
-def select_temporal(
-    inputs: list[dict[str, Any]], ridges: tuple[float, float], mean_weight: float = 0.0
-) -> dict[str, Any]:
-    """The temporal stage's settings that do best on users the merge was not fitted on.
+def _score(acc: dict[str, dict[str, float]], merged: str = "merged") -> float:
+    """Merged / recalibrated glove, joint MAE plus the Table 4 metric (the two figures issue 6
+    asks of the merge), from :func:`_merged_accuracy`-shaped figures."""
+    mae, dev = acc["joint_mae_rad"], acc["mean_angle_dev_rad"]
+    return mae[merged] / mae["glove"] + dev[merged] / dev["glove"]
 
-    The merge (at ``ridges`` and ``mean_weight``) is fitted on every other training user and
-    the settings of :data:`TEMPORAL_GRID` are tried on the takes of the rest, and the other way
-    round; each setting is scored by the mean over those users of merged / recalibrated glove,
-    joint MAE plus the Table 4 metric (the two figures issue 6 asks of the merge). Users, not
-    motion, are held out: the stage works on what persists within one user's take.
+
+def _novel_motion_score(
+    inputs: list[dict[str, Any]], ridges: tuple[float, float], mean_weight: float
+) -> float:
+    """Mean :func:`_score` of the merge frame by frame over the folds of :func:`_motion_folds`:
+    on the check users' frames of the motions the fold did not fit."""
+    scores = []
+    for rows, check_users, motion in _motion_folds(inputs):
+        learned, _, _ = _fit_learned(inputs, rows, *ridges, mean_weight=mean_weight)
+        for i in check_users:
+            unseen = (inputs[i]["motion"] >= 0) & (inputs[i]["motion"] != motion)
+            if unseen.sum() >= 10:
+                scores.append(_score(_merged_accuracy(learned, inputs[i], unseen)))
+    return float(np.mean(scores))
+
+
+def select_settings(
+    inputs: list[dict[str, Any]],
+    ridges: tuple[float, float],
+    mean_weights: tuple[float, ...] = MEAN_WEIGHT_GRID,
+    temporal_grid: tuple[tuple[float, float, float], ...] = TEMPORAL_GRID,
+) -> dict[str, Any]:
+    """The merge's mean weight and temporal stage that do best where the merge was not fitted.
+
+    For each weight of ``mean_weights``, the merge (at ``ridges``) is fitted on every other
+    training user and each temporal setting of ``temporal_grid`` ((smoothing_tau_s, bias_tau_s,
+    bias_gain)) is tried on the takes of the rest, and the other way round, scored by the mean
+    over those users of :func:`_score` (merged / recalibrated glove, joint MAE plus Table 4).
+    The temporal stage works on what persists within one user's take, so held-out users are its
+    test. The weight is also a pose-dependent correction: each weight's best score on held-out
+    users is added to its score on motion the fit did not see (:func:`_novel_motion_score`;
+    needs ``motion`` in every input, :func:`motion_sequence`, when there is more than one weight
+    to choose from), and the lowest sum wins. On held-out users alone the weight looks better
+    than it is: every simulated user plays the same two ICVL sequences.
+
+    Returns ``mean_weight``, ``temporal``, the scored ``grid`` (weight x temporal setting, held-out
+    users) and ``weights`` (per weight: its best held-out-user score, its novel-motion score
+    or None, and their sum).
     """
     halves = [[i for i in range(len(inputs)) if i % 2 == h] for h in (0, 1)]
     if len(halves[1]) < 2:
-        raise SystemExit("the temporal selection needs four training users at least")
-    takes = []
-    for fit_users, check_users in (halves, halves[::-1]):
-        rows = [
-            np.full(len(inp["truth"]), i in fit_users, dtype=bool) for i, inp in enumerate(inputs)
-        ]
-        learned, _, _ = _fit_learned(inputs, rows, *ridges, mean_weight=mean_weight)
-        for i in check_users:
-            inp = {**inputs[i], "glove": learned.recalibrate_glove(inputs[i]["glove_raw"])}
-            fused = _fuse(inp, LocalFusionParams(error_model=learned))
-            takes.append((inp, fused, angle_accuracy(inp["glove"], inp["truth"])))
-    table, settings = [], []
-    for smoothing, tau, gain in TEMPORAL_GRID:
-        prm = TemporalMergeParams(smoothing_tau_s=smoothing, bias_tau_s=tau, bias_gain=gain)
-        mae, dev = [], []
-        for inp, fused, glove in takes:
-            merged = angle_accuracy(_through_time(inp, fused, prm), inp["truth"])
-            mae.append(merged["joint_mae_rad"] / glove["joint_mae_rad"])  # type: ignore[operator]
-            dev.append(
-                merged["mean_angle_dev_rad"]["mean"] / glove["mean_angle_dev_rad"]["mean"]  # type: ignore[index]
+        raise SystemExit("the settings selection needs four training users at least")
+    table: list[dict[str, Any]] = []
+    weights: list[dict[str, Any]] = []
+    for weight in mean_weights:
+        takes = []
+        for fit_users, check_users in (halves, halves[::-1]):
+            rows = [
+                np.full(len(inp["truth"]), i in fit_users, dtype=bool)
+                for i, inp in enumerate(inputs)
+            ]
+            learned, _, _ = _fit_learned(inputs, rows, *ridges, mean_weight=weight)
+            for i in check_users:
+                inp = {**inputs[i], "glove": learned.recalibrate_glove(inputs[i]["glove_raw"])}
+                fused = _fuse(inp, LocalFusionParams(error_model=learned))
+                takes.append((inp, fused, angle_accuracy(inp["glove"], inp["truth"])))
+        rows_of_weight = []
+        for smoothing, tau, gain in temporal_grid:
+            prm = TemporalMergeParams(smoothing_tau_s=smoothing, bias_tau_s=tau, bias_gain=gain)
+            mae, dev = [], []
+            for inp, fused, glove in takes:
+                merged = angle_accuracy(_through_time(inp, fused, prm), inp["truth"])
+                mae.append(merged["joint_mae_rad"] / glove["joint_mae_rad"])  # type: ignore[operator]
+                dev.append(
+                    merged["mean_angle_dev_rad"]["mean"] / glove["mean_angle_dev_rad"]["mean"]  # type: ignore[index]
+                )
+            rows_of_weight.append(
+                {
+                    "mean_weight": weight,
+                    **prm.to_dict(),
+                    "merged_over_glove_joint_mae": float(np.mean(mae)),
+                    "merged_over_glove_mean_angle_dev": float(np.mean(dev)),
+                }
             )
-        settings.append(prm)
-        table.append(
+        table.extend(rows_of_weight)
+        users = min(
+            r["merged_over_glove_joint_mae"] + r["merged_over_glove_mean_angle_dev"]
+            for r in rows_of_weight
+        )
+        motion = _novel_motion_score(inputs, ridges, weight) if len(mean_weights) > 1 else None
+        weights.append(
             {
-                **prm.to_dict(),
-                "merged_over_glove_joint_mae": float(np.mean(mae)),
-                "merged_over_glove_mean_angle_dev": float(np.mean(dev)),
+                "mean_weight": weight,
+                "held_out_users": users,
+                "held_out_motion": motion,
+                "score": users + (motion or 0.0),
             }
         )
-    scores = [
-        row["merged_over_glove_joint_mae"] + row["merged_over_glove_mean_angle_dev"]
-        for row in table
-    ]
-    chosen = settings[int(np.argmin(scores))]
-    return {"temporal": chosen, "grid": table}
+    weight = min(weights, key=lambda w: w["score"])["mean_weight"]
+    best = min(
+        (r for r in table if r["mean_weight"] == weight),
+        key=lambda r: r["merged_over_glove_joint_mae"] + r["merged_over_glove_mean_angle_dev"],
+    )
+    temporal = TemporalMergeParams(
+        smoothing_tau_s=best["smoothing_tau_s"],
+        bias_tau_s=best["bias_tau_s"],
+        bias_gain=best["bias_gain"],
+    )
+    return {"mean_weight": weight, "temporal": temporal, "grid": table, "weights": weights}
 
 
 def fit_learned_from_demos(
@@ -876,22 +970,39 @@ def fit_learned_from_demos(
     ridges: tuple[float, float] | None = None,
     library: list[np.ndarray] | None = None,
     temporal: TemporalMergeParams | None = None,
-    mean_weight: float = 0.0,
+    mean_weight: float | None = None,
 ) -> dict[str, Any]:
     """Fit the learned merge on training subjects' demo folders and write it (module docstring).
 
-    ``ridges`` (recalibration, merge; per fitted frame) skips the selection
-    (:func:`select_ridges`), ``temporal`` the temporal stage's (:func:`select_temporal`);
-    ``mean_weight`` is both fits' (:func:`fit_merge_weights`); ``library`` replaces
+    ``ridges`` (recalibration, merge; per fitted frame) skips their selection
+    (:func:`select_ridges`); ``mean_weight`` (the merge's, :func:`fit_merge_weights`) and
+    ``temporal`` fix theirs (:func:`select_settings`); ``library`` replaces
     :func:`motion_library` (tests).
     """
     inputs = _training_inputs(folders, cache)
+    if ridges is None or mean_weight is None:
+        # Both selections check on motion the fit did not see.
+        inputs = _label_motion(inputs, motion_library() if library is None else library)
     if ridges is None:
-        library = motion_library() if library is None else library
-        selection = select_ridges(_label_motion(inputs, library))
+        selection = select_ridges(inputs)
         ridges = (selection["ridge_recal"], selection["ridge_merge"])
     else:
         selection = {"ridge_recal": ridges[0], "ridge_merge": ridges[1], "grid": "given"}
+    if mean_weight is None or temporal is None:
+        picked = select_settings(
+            inputs,
+            ridges,
+            MEAN_WEIGHT_GRID if mean_weight is None else (mean_weight,),
+            TEMPORAL_GRID
+            if temporal is None
+            else ((temporal.smoothing_tau_s, temporal.bias_tau_s, temporal.bias_gain),),
+        )
+        mean_weight = picked["mean_weight"] if mean_weight is None else mean_weight
+        temporal = picked["temporal"] if temporal is None else temporal
+        settings_grid: Any = picked["grid"]
+        weight_scores: Any = picked["weights"]
+    else:
+        settings_grid = weight_scores = "given"
     every = [np.ones(len(inp["truth"]), bool) for inp in inputs]
     stage, n_recal, n_merge = _fit_learned(inputs, every, *ridges, mean_weight=mean_weight)
     prov = _fit_provenance(
@@ -908,13 +1019,12 @@ def fit_learned_from_demos(
         if selection["grid"] != "given"
         else "given (--ridges)"
     )
-    if temporal is None:
-        picked = select_temporal(inputs, ridges, mean_weight)
-        temporal, temporal_grid = picked["temporal"], picked["grid"]
-        prov["temporal_selection"] = "two halves of the training users (select_temporal)"
-    else:
-        temporal_grid = "given"
-        prov["temporal_selection"] = "given"
+    prov["settings_selection"] = (
+        "mean weight on held-out training users and motion, temporal stage on held-out "
+        "training users (select_settings)"
+        if settings_grid != "given"
+        else "given"
+    )
     learned = dataclasses.replace(stage, provenance=prov, temporal=temporal)
     learned.save(out)
     return {
@@ -924,7 +1034,8 @@ def fit_learned_from_demos(
         "ridge_selection": selection,
         "mean_weight": mean_weight,
         "temporal": temporal.to_dict(),
-        "temporal_selection": temporal_grid,
+        "settings_selection": settings_grid,
+        "mean_weight_selection": weight_scores,
     }
 
 
@@ -1059,9 +1170,8 @@ def main() -> None:
         "--mean-weight",
         type=float,
         metavar="W",
-        default=0.0,
-        help="with --fit: weight of the frame's mean-angle deviation in both fits' loss "
-        "(default 0)",
+        help="with --fit: weight of the frame's mean-angle deviation in the merge's loss "
+        "instead of selecting it",
     )
     ap.add_argument("--out", type=Path, help="where --fit / --fit-error-model write (JSON)")
     ap.add_argument("--no-cache", action="store_true", help="recompute the depth tracks")

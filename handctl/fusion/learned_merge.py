@@ -41,8 +41,12 @@ ridge-regularised, from the least-squares solution. Each frame's loss is the sum
 absolute errors (the evaluation's joint MAE) plus ``mean_weight`` times 21 times the absolute
 error of its mean angle (the paper's Table 4 metric): the angles' errors are skewed and
 correlated, so a fit of each angle's median alone leaves the frame's mean angle off by what the
-medians miss of the mean. The shipped merge was fitted with weight 0 (the file's provenance
-says which; ``benchmarks/bench_local_fusion.py`` says why).
+medians miss of the mean. The shipped merge's fit has weight 3 and its recalibration's 0
+(the file's provenance says which; ``benchmarks/bench_local_fusion.py`` says why: the
+recalibrated glove is the engine's output wherever depth has no pose, so it is fitted for each
+angle). Both were fitted on training users the depth network was not trained on: on its own
+training subjects its depth is better than on a new user's, and a merge fitted there trusts it
+too much.
 The shipped fit's ridges were chosen on motion it had not seen (``select_ridges`` in the
 benchmark; the values per fitted frame are in the file's provenance): every simulated user's
 fingers play excerpts of the same two ICVL sequences, so a map checked only on held-out users

@@ -120,6 +120,17 @@ def heat_weights(
     return weight.astype(np.float32)
 
 
+def take_subject(config: DataConfig, take: int) -> str:
+    """The simulated subject whose hand take number ``take`` renders (``PREFIX-NNNN``)."""
+    return f"{config.subject_prefix}-{take:04d}"
+
+
+def rendered_subjects(config: DataConfig) -> frozenset[str]:
+    """Every subject whose hand the renders of ``config`` show (a network trained on them has
+    seen these hands)."""
+    return frozenset(take_subject(config, take) for take in range(config.n_takes))
+
+
 def render_take(config: DataConfig, take: int, input_size: int) -> Samples | None:
     """Samples of one simulated take (None when no frame of it shows a hand-like blob)."""
     import dataclasses as dc
@@ -130,7 +141,7 @@ def render_take(config: DataConfig, take: int, input_size: int) -> Samples | Non
     from handctl.sim.depth_render import render_depth
     from handctl.sim.world import SimWorld, joint_visibility
 
-    name = f"{config.subject_prefix}-{take:04d}"
+    name = take_subject(config, take)
     scenario = SCENARIOS[take % len(SCENARIOS)]
     rng = np.random.default_rng([config.seed, take, 7])
     world = SimWorld(

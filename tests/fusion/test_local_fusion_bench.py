@@ -104,6 +104,39 @@ def test_fit_refuses_users_that_are_not_training_subjects(tmp_path: Path) -> Non
     assert not (tmp_path / "x.json").exists()
 
 
+def test_fit_refuses_the_depth_networks_own_training_subjects(tmp_path: Path) -> None:
+    # The shipped network was trained on renders of train-0000 to train-0479: its depth is
+    # better on those hands than on a new user's, and a merge fitted there trusts it too much.
+    seen = bench.depth_training_subjects()
+    assert "train-0005" in seen and "train-9900" not in seen
+    folder = _folder(tmp_path, "train-0005", 0)
+    with pytest.raises(SystemExit, match="depth network was trained on renders of 'train-0005'"):
+        bench.fit_learned_from_demos([folder], tmp_path / "x.json", cache=True)
+    assert not (tmp_path / "x.json").exists()
+
+
+def test_depth_training_subjects_are_read_from_the_sidecar(tmp_path: Path) -> None:
+    weights = tmp_path / "net.pt"
+    weights.with_suffix(".json").write_text(
+        '{"train_config": {"data": {"subject_prefix": "sim", "n_takes": 3}}}'
+    )
+    assert bench.depth_training_subjects(weights) == {"sim-0000", "sim-0001", "sim-0002"}
+    weights.with_suffix(".json").write_text('{"network": {}}')  # an older sidecar: unknown
+    assert bench.depth_training_subjects(weights) == frozenset()
+
+
+def test_the_mean_weight_is_the_merges_and_leaves_the_recalibration_alone(tmp_path: Path) -> None:
+    inputs = bench._training_inputs(
+        [_folder(tmp_path, f"train-995{i}", i, n=200) for i in range(2)], cache=True
+    )
+    every = [np.ones(len(inp["truth"]), bool) for inp in inputs]
+    plain, _, _ = bench._fit_learned(inputs, every, 1e-4, 1e-4, mean_weight=0.0)
+    weighted, _, _ = bench._fit_learned(inputs, every, 1e-4, 1e-4, mean_weight=30.0)
+    # The recalibrated glove is the engine's output wherever depth has no pose.
+    np.testing.assert_array_equal(plain.glove_weights, weighted.glove_weights)
+    assert np.abs(plain.merge_weights - weighted.merge_weights).max() > 1e-3
+
+
 def test_motion_sequence_names_the_nearest_motion_and_leaves_others_out() -> None:
     lib = _motions()
     frames = np.stack([lib[1][10] + 0.01, lib[0][100], lib[0][0] + 1.0, np.full(21, np.nan)])
@@ -146,7 +179,14 @@ def test_select_ridges_holds_out_motion_not_just_users(
     assert same["glove"] < 0.5 * same["glove_raw"]
 
     out = tmp_path / "learned.json"
-    fitted = bench.fit_learned_from_demos(train, out, cache=True, library=_motions(150))
+    fitted = bench.fit_learned_from_demos(
+        train,
+        out,
+        cache=True,
+        library=_motions(150),
+        temporal=TemporalMergeParams(bias_gain=0.0),
+        mean_weight=0.0,
+    )
     assert fitted["ridge_selection"]["ridge_recal"] == 30.0
     assert load_learned_merge(out).provenance["ridge_per_frame"]["recalibration"] == 30.0
 
@@ -177,30 +217,56 @@ def test_novel_motion_scores_a_merge_on_the_motion_it_left_out(tmp_path: Path) -
     }
 
 
-def test_select_temporal_carries_a_per_user_glove_bias_it_can_see(tmp_path: Path) -> None:
+def test_select_settings_carries_a_per_user_glove_bias_it_can_see(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # Each user's glove is off by its own offset (no common part to recalibrate away); depth is
     # accurate where it finds the hand (80 % of frames). A bias learned from depth is what the
     # glove-only frames need, so a gain above 0 must win, on users the merge was not fitted on.
     def user(name: str, seed: int, bias: float) -> Path:
-        return _folder(tmp_path, name, seed, glove_bias=(bias, bias), glove_gain=1.0, glove_noise=0)
+        return _folder(
+            tmp_path, name, seed, n=400, glove_bias=(bias, bias), glove_gain=1.0, glove_noise=0
+        )
 
     train = [user(f"train-960{i}", i, b) for i, b in enumerate((0.25, -0.2, 0.3, -0.25))]
     inputs = bench._training_inputs(train, cache=True)
     # A strong recalibration ridge: with four users an affine map of the glove angles could
     # tell the users apart by their offsets and learn each one's.
-    ridges = (30.0, 1e-4)
-    picked = bench.select_temporal(inputs, ridges)
+    ridges = (30.0, 0.03)
+    for inp in inputs:
+        inp["motion"] = bench.motion_sequence(inp["truth"], _motions(200))
+    grid = tuple((s, 10.0, g) for s in (0.0, 0.03) for g in (0.0, 0.3, 0.7))
+    picked = bench.select_settings(inputs, ridges, mean_weights=(0.0, 30.0), temporal_grid=grid)
     assert picked["temporal"].bias_gain > 0.0
-    by_gain = {}
+    by_gain, by_weight = {}, {}
     for row in picked["grid"]:
         score = row["merged_over_glove_joint_mae"] + row["merged_over_glove_mean_angle_dev"]
         by_gain.setdefault(row["bias_gain"], []).append(score)
+        by_weight.setdefault(row["mean_weight"], []).append(score)
     assert min(by_gain[0.7]) < min(by_gain[0.0]) - 0.05
+    # Every weight is fitted and scored with every temporal setting; the best pair wins.
+    assert len(picked["grid"]) == 2 * len(grid)
+    assert by_weight[0.0] != by_weight[30.0]
+    # The weight is chosen on held-out users plus held-out motion, the temporal stage for it.
+    scores = {w["mean_weight"]: w for w in picked["weights"]}
+    for w, row in scores.items():
+        assert row["held_out_users"] == min(by_weight[w])
+        assert row["score"] == row["held_out_users"] + row["held_out_motion"]
+    assert picked["mean_weight"] == min(scores, key=lambda w: scores[w]["score"])
+    chosen = [r for r in picked["grid"] if r["mean_weight"] == picked["mean_weight"]]
+    top = min(
+        chosen,
+        key=lambda r: r["merged_over_glove_joint_mae"] + r["merged_over_glove_mean_angle_dev"],
+    )
+    assert picked["temporal"].bias_gain == top["bias_gain"]
 
     out = tmp_path / "learned.json"
-    fitted = bench.fit_learned_from_demos(train, out, cache=True, ridges=ridges)
+    monkeypatch.setattr(bench, "TEMPORAL_GRID", grid)
+    fitted = bench.fit_learned_from_demos(train, out, cache=True, ridges=ridges, mean_weight=0.0)
     learned = load_learned_merge(out)
     assert learned.temporal is not None and learned.temporal.to_dict() == fitted["temporal"]
+    assert learned.provenance["mean_weight"] == fitted["mean_weight"] == 0.0
+    assert len(fitted["settings_selection"]) == len(grid)  # the weight was given
     held_out = user("eval-9600", 20, 0.15)
     report = bench.demo_accuracy([held_out], learned, bench.load_error_model(), cache=True)
     local = report["users"][0]["local"]
