@@ -904,6 +904,8 @@ def select_settings(
     halves = [[i for i in range(len(inputs)) if i % 2 == h] for h in (0, 1)]
     if len(halves[1]) < 2:
         raise SystemExit("the settings selection needs four training users at least")
+    if len(mean_weights) > 1 and not all("motion" in inp for inp in inputs):
+        raise SystemExit("choosing the mean weight needs each input's motion (motion_sequence)")
     table: list[dict[str, Any]] = []
     weights: list[dict[str, Any]] = []
     for weight in mean_weights:

@@ -233,6 +233,8 @@ def test_select_settings_carries_a_per_user_glove_bias_it_can_see(
     # A strong recalibration ridge: with four users an affine map of the glove angles could
     # tell the users apart by their offsets and learn each one's.
     ridges = (30.0, 0.03)
+    with pytest.raises(SystemExit, match="needs each input's motion"):
+        bench.select_settings(inputs, ridges, mean_weights=(0.0, 30.0))
     for inp in inputs:
         inp["motion"] = bench.motion_sequence(inp["truth"], _motions(200))
     grid = tuple((s, 10.0, g) for s in (0.0, 0.03) for g in (0.0, 0.3, 0.7))
