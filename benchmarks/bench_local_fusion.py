@@ -908,6 +908,7 @@ def select_settings(
         raise SystemExit("choosing the mean weight needs each input's motion (motion_sequence)")
     table: list[dict[str, Any]] = []
     weights: list[dict[str, Any]] = []
+    temporal_of: dict[float, TemporalMergeParams] = {}
     for weight in mean_weights:
         takes = []
         for fit_users, check_users in (halves, halves[::-1]):
@@ -920,7 +921,7 @@ def select_settings(
                 inp = {**inputs[i], "glove": learned.recalibrate_glove(inputs[i]["glove_raw"])}
                 fused = _fuse(inp, LocalFusionParams(error_model=learned))
                 takes.append((inp, fused, angle_accuracy(inp["glove"], inp["truth"])))
-        rows_of_weight = []
+        users = np.inf
         for smoothing, tau, gain in temporal_grid:
             prm = TemporalMergeParams(smoothing_tau_s=smoothing, bias_tau_s=tau, bias_gain=gain)
             mae, dev = [], []
@@ -930,19 +931,16 @@ def select_settings(
                 dev.append(
                     merged["mean_angle_dev_rad"]["mean"] / glove["mean_angle_dev_rad"]["mean"]  # type: ignore[index]
                 )
-            rows_of_weight.append(
-                {
-                    "mean_weight": weight,
-                    **prm.to_dict(),
-                    "merged_over_glove_joint_mae": float(np.mean(mae)),
-                    "merged_over_glove_mean_angle_dev": float(np.mean(dev)),
-                }
-            )
-        table.extend(rows_of_weight)
-        users = min(
-            r["merged_over_glove_joint_mae"] + r["merged_over_glove_mean_angle_dev"]
-            for r in rows_of_weight
-        )
+            row = {
+                "mean_weight": weight,
+                **prm.to_dict(),
+                "merged_over_glove_joint_mae": float(np.mean(mae)),
+                "merged_over_glove_mean_angle_dev": float(np.mean(dev)),
+            }
+            table.append(row)
+            score = row["merged_over_glove_joint_mae"] + row["merged_over_glove_mean_angle_dev"]
+            if score < users:
+                users, temporal_of[weight] = score, prm
         motion = _novel_motion_score(inputs, ridges, weight) if len(mean_weights) > 1 else None
         weights.append(
             {
@@ -953,16 +951,12 @@ def select_settings(
             }
         )
     weight = min(weights, key=lambda w: w["score"])["mean_weight"]
-    best = min(
-        (r for r in table if r["mean_weight"] == weight),
-        key=lambda r: r["merged_over_glove_joint_mae"] + r["merged_over_glove_mean_angle_dev"],
-    )
-    temporal = TemporalMergeParams(
-        smoothing_tau_s=best["smoothing_tau_s"],
-        bias_tau_s=best["bias_tau_s"],
-        bias_gain=best["bias_gain"],
-    )
-    return {"mean_weight": weight, "temporal": temporal, "grid": table, "weights": weights}
+    return {
+        "mean_weight": weight,
+        "temporal": temporal_of[weight],
+        "grid": table,
+        "weights": weights,
+    }
 
 
 def fit_learned_from_demos(
