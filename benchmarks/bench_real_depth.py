@@ -106,6 +106,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", type=Path, default=None, help="weights (.pt); default shipped")
     parser.add_argument("--repeats", type=int, default=20, help="timed runs per case")
     parser.add_argument(
+        "--hand",
+        choices=("right", "left"),
+        default="right",
+        help="the hand the depth estimator is told it sees (the NYU hand is a right hand: left "
+        "mirrors the frame, a check of whether the network reads it as mirrored)",
+    )
+    parser.add_argument(
         "--estimator",
         choices=("depth", "mediapipe"),
         default="depth",
@@ -126,7 +133,7 @@ def main(argv: list[str] | None = None) -> int:
     from handctl.perception.estimator import DepthPoseEstimator
 
     torch.set_num_threads(1)
-    estimator = DepthPoseEstimator.load(args.model)
+    estimator = DepthPoseEstimator.load(args.model, hand=args.hand)
     intr = frame.intrinsics
     u, v = TORSO_PX
     z = frame.depth_mm[v, u] * 1e-3

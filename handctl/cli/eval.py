@@ -323,6 +323,11 @@ def eval_depth(
         help="depth (handctl's network), or mediapipe (MediaPipe Hands on the dataset's "
         "registered colour, lifted with the depth; NYU; needs the mediapipe package).",
     ),
+    hand: str = typer.Option(
+        "right",
+        "--hand",
+        help="right or left: a left hand is estimated on the mirrored frame (depth estimator).",
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
@@ -337,6 +342,10 @@ def eval_depth(
 
     if estimator_name not in ("depth", "mediapipe"):
         raise typer.BadParameter("--estimator must be depth or mediapipe")
+    if hand not in ("right", "left"):
+        raise typer.BadParameter("--hand must be right or left")
+    if hand != "right" and estimator_name == "mediapipe":
+        raise typer.BadParameter("--hand left goes with the depth estimator")
     kind, folder, _ = parse_spec(dataset)
     data = open_dataset(kind, folder)
     colour = estimator_name == "mediapipe"
@@ -345,7 +354,7 @@ def eval_depth(
 
         estimator = MediaPipeRGBDEstimator.load()
     else:
-        estimator = DepthPoseEstimator.load(model, device=device)
+        estimator = DepthPoseEstimator.load(model, device=device, hand=hand)
     with task_progress(enabled=not quiet and not as_json) as update:
         result = evaluate_depth_dataset(
             estimator,

@@ -37,6 +37,11 @@ def pose(
     rgb: Path | None = typer.Option(
         None, "--rgb", help="With --estimator mediapipe: colour image or folder, registered."
     ),
+    hand: str = typer.Option(
+        "right",
+        "--hand",
+        help="right or left: a left hand is estimated on the mirrored frame (depth estimator).",
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the poses as JSON."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
@@ -52,6 +57,10 @@ def pose(
         raise typer.BadParameter("--depth-scale must be positive")
     if estimator_name not in ("depth", "mediapipe"):
         raise typer.BadParameter("--estimator must be depth or mediapipe")
+    if hand not in ("right", "left"):
+        raise typer.BadParameter("--hand must be right or left")
+    if hand != "right" and estimator_name == "mediapipe":
+        raise typer.BadParameter("--hand left goes with the depth estimator")
     if (estimator_name == "mediapipe") != (rgb is not None):
         raise typer.BadParameter("--rgb goes with --estimator mediapipe (and it needs one)")
     files = depth_images(source)
@@ -62,7 +71,7 @@ def pose(
 
         estimator = MediaPipeRGBDEstimator.load()
     else:
-        estimator = DepthPoseEstimator.load(model)
+        estimator = DepthPoseEstimator.load(model, hand=hand)
     with task_progress(enabled=not quiet and not as_json and len(files) > 1) as update:
         results = pose_frames(
             files,

@@ -76,6 +76,12 @@ class DataConfig:
         "probability that a mesh hand holding nothing takes a motion-library posture (perturbed) "
         "instead of uniform angles",
     )
+    mesh_left_fraction: float = doc_field(
+        0.2,
+        "share of mesh hands that are left hands (the right mesh mirrored, labels mirrored too); "
+        "0 trains a right-hand network that sees left hands by mirroring the frame "
+        "(DepthPoseEstimator hand='left')",
+    )
     negative_fraction: float = doc_field(
         0.0, "share of each take's frames with no hand in view (all heatmap targets zero)"
     )
@@ -85,11 +91,16 @@ class DataConfig:
     )
 
     def __post_init__(self) -> None:
-        shares = (self.mesh_fraction, self.negative_fraction, self.mesh_posture_prob)
+        shares = (
+            self.mesh_fraction,
+            self.negative_fraction,
+            self.mesh_posture_prob,
+            self.mesh_left_fraction,
+        )
         if not all(0.0 <= x <= 1.0 for x in shares):
             raise ConfigError(
-                "data mesh_fraction, negative_fraction and mesh_posture_prob must lie in [0, 1], "
-                f"got {shares[0]}, {shares[1]}, {shares[2]}"
+                "data mesh_fraction, negative_fraction, mesh_posture_prob and mesh_left_fraction "
+                f"must lie in [0, 1], got {', '.join(f'{x:g}' for x in shares)}"
             )
         if self.mesh_fraction + self.negative_fraction > 1.0:
             raise ConfigError("data mesh_fraction + negative_fraction must not exceed 1")
@@ -289,7 +300,11 @@ def _render_scenes(
     intr = realsense_d435_depth()
     noises = [DepthNoise.preset(n) for n in config.noise_models.split(",")]
     shape = Subject.from_name(take_subject(config, take)).hand
-    options = SceneOptions(view=config.mesh_view, posture_prob=config.mesh_posture_prob)
+    options = SceneOptions(
+        view=config.mesh_view,
+        posture_prob=config.mesh_posture_prob,
+        left_fraction=config.mesh_left_fraction,
+    )
     for _ in range(n_mesh):
         drawn = sample_hand_scene(rng, shape, options)
         frame = render_depth(drawn.scene, intr, rng, noises[int(rng.integers(len(noises)))])
@@ -346,6 +361,7 @@ def _scene_tag(config: DataConfig) -> str:
         f"_m{config.mesh_fraction:g}{config.mesh_view[0]}_q{config.negative_fraction:g}"
         f"_c{noise:04x}_w2"
         + (f"_p{config.mesh_posture_prob:g}" if config.mesh_posture_prob else "")
+        + (f"_l{config.mesh_left_fraction:g}" if config.mesh_left_fraction != 0.2 else "")
     )
 
 

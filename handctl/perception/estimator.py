@@ -13,10 +13,16 @@ the forearm or catch only part of the hand, e.g. in third-person views where the
 enter at the image border). The training renders are cut the same way
 (:func:`handctl.perception.crop.training_crop`), so the second window is the kind the network
 was trained on.
+
+Handedness: the network is a right-hand network. A left hand is estimated by mirroring the frame
+(``u -> W - 1 - u``, ``cx -> W - 1 - cx``, which is ``x -> -x`` in ``Sc``), estimating the right
+hand it shows, and mirroring the result back (``hand="left"``); the joints keep the names of
+``H_D`` (thumb, index, ...), now of the left hand.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -36,6 +42,9 @@ if TYPE_CHECKING:
 
 #: The weights shipped with handctl.
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "depth_pose.pt"
+
+#: The hands :class:`DepthPoseEstimator` estimates.
+HANDS = ("right", "left")
 
 
 @dataclass(frozen=True)
@@ -79,6 +88,8 @@ class DepthPoseEstimator:
         Torch device of the model.
     metadata : dict, optional
         The weights' sidecar (provenance, metrics).
+    hand : str
+        ``right`` or ``left`` (a left hand is estimated on the mirrored frame).
     """
 
     def __init__(
@@ -88,7 +99,11 @@ class DepthPoseEstimator:
         *,
         device: str = "cpu",
         metadata: dict[str, Any] | None = None,
+        hand: str = "right",
     ) -> None:
+        if hand not in HANDS:
+            raise ConfigError(f"hand must be one of {HANDS}, got {hand!r}")
+        self.hand = hand
         self.model = model.to(device).eval()
         self.config = config
         self.device = device
@@ -103,7 +118,9 @@ class DepthPoseEstimator:
         self.recentre_m = float(self.metadata.get("recentre_m", 0.0))
 
     @classmethod
-    def load(cls, path: str | Path | None = None, *, device: str = "cpu") -> DepthPoseEstimator:
+    def load(
+        cls, path: str | Path | None = None, *, device: str = "cpu", hand: str = "right"
+    ) -> DepthPoseEstimator:
         """Load weights (a state dict) and their JSON sidecar (same name, ``.json``).
 
         Parameters
@@ -112,11 +129,14 @@ class DepthPoseEstimator:
             The ``.pt`` file; None: the weights shipped in the package.
         device : str
             ``cpu`` or ``cuda``.
+        hand : str
+            ``right`` or ``left``.
 
         Raises
         ------
         ConfigError
-            Missing or unreadable weights or sidecar, or weights that do not fit the sidecar.
+            Missing or unreadable weights or sidecar, weights that do not fit the sidecar, or
+            an unknown hand.
         """
         from handctl.perception.network import build_network
 
@@ -133,7 +153,7 @@ class DepthPoseEstimator:
             raise ConfigError(f"{sidecar}: not a depth-pose sidecar ({exc})") from None
         model = build_network(config)
         load_state_dict_into(model, weights, device=device, what="depth-pose weights")
-        return cls(model, config, device=device, metadata=meta)
+        return cls(model, config, device=device, metadata=meta, hand=hand)
 
     @property
     def map_size(self) -> int:
@@ -195,6 +215,22 @@ class DepthPoseEstimator:
         """
         if hints_Sc is not None and len(hints_Sc) != len(frames):
             raise ShapeError(f"{len(hints_Sc)} hints for {len(frames)} frames")
+        if self.hand == "right":
+            return self._estimate_right(frames, intrinsics, hints_Sc)
+        for frame in frames:
+            check_frame(frame, intrinsics)
+        mirrored = _mirror_intrinsics(intrinsics)
+        hints = None if hints_Sc is None else [None if h is None else _flip_x(h) for h in hints_Sc]
+        poses = self._estimate_right([f[:, ::-1] for f in frames], mirrored, hints)
+        return [_mirror_pose(p, intrinsics) for p in poses]
+
+    def _estimate_right(
+        self,
+        frames: list[np.ndarray],
+        intrinsics: CameraIntrinsics,
+        hints_Sc: list[np.ndarray | None] | None,
+    ) -> list[DepthPose]:
+        """:meth:`estimate_batch` of a right hand."""
         crops: list[tuple[HandCrop, np.ndarray]] = []
         for i, frame in enumerate(frames):
             check_frame(frame, intrinsics)
@@ -254,3 +290,35 @@ class DepthPoseEstimator:
             )
             for k, (crop, _) in enumerate(crops)
         ]
+
+
+def _flip_x(p_Sc: np.ndarray) -> np.ndarray:
+    """Points mirrored in the camera's y-z plane (``x -> -x``), shape kept, m."""
+    out = np.array(p_Sc, dtype=np.float64)
+    out[..., 0] *= -1.0
+    return out
+
+
+def _mirror_intrinsics(intr: CameraIntrinsics) -> CameraIntrinsics:
+    """The intrinsics of the frame mirrored left to right (``u -> W - 1 - u``)."""
+    return dataclasses.replace(intr, cx=intr.width - 1 - intr.cx)
+
+
+def _mirror_pose(pose: DepthPose, intr: CameraIntrinsics) -> DepthPose:
+    """A pose estimated on the mirrored frame, mirrored back into the frame of ``intr``."""
+    c = pose.crop
+    u0, v0, u1, v1 = c.box
+    centre = np.array(c.centre_uvz, dtype=np.float64)
+    centre[0] = intr.width - 1 - centre[0]
+    crop = dataclasses.replace(
+        c,
+        centre_uvz=centre,
+        box=(intr.width - 1 - u1, v0, intr.width - 1 - u0, v1),
+        intrinsics=intr,
+    )
+    return dataclasses.replace(
+        pose,
+        joints_Sc=_flip_x(pose.joints_Sc),
+        heatmaps=np.ascontiguousarray(pose.heatmaps[..., ::-1]),
+        crop=crop,
+    )

@@ -90,6 +90,25 @@ def test_mesh_renders_are_deterministic_and_cached_apart(tmp_path: Path) -> None
     assert any(p.name.endswith("_d20_takes0000-0000.npz") for p in tmp_path.glob("*.npz"))
 
 
+def test_right_hands_only_is_its_own_cache(tmp_path: Path) -> None:
+    """``mesh_left_fraction=0`` (a right-hand network; left hands by mirroring the frame at
+    inference) renders other frames than the default 20 % mirrored hands, cached apart."""
+    right = DataConfig(**{**MESH.__dict__, "frames_per_take": 8, "mesh_left_fraction": 0.0})
+    mixed = DataConfig(**{**MESH.__dict__, "frames_per_take": 8, "mesh_left_fraction": 1.0})
+    a, b = render_take(right, 0, 32), render_take(mixed, 0, 32)
+    assert a is not None and b is not None
+    # The take's own frames come first and are the same; the first mesh frame is the same draw
+    # with x -> -x (later ones differ: the renders' noise draws depend on what they show).
+    same = np.all(a.joints_Sc == b.joints_Sc, axis=(1, 2))
+    first = int(np.argmin(same))
+    assert same[:first].all() and not same[first]
+    np.testing.assert_allclose(a.joints_Sc[first, :, 0], -b.joints_Sc[first, :, 0], atol=1e-6)
+    np.testing.assert_allclose(a.joints_Sc[first, :, 1:], b.joints_Sc[first, :, 1:], atol=1e-6)
+    build_dataset(right, tmp_path, input_size=32)
+    (name,) = [p.name for p in tmp_path.glob("*.npz")]
+    assert "_l0_" in name
+
+
 @pytest.mark.parametrize(
     ("field", "value", "match"),
     [
@@ -97,6 +116,7 @@ def test_mesh_renders_are_deterministic_and_cached_apart(tmp_path: Path) -> None
         ("negative_fraction", 0.8, "exceed"),
         ("mesh_view", "overhead", "mesh_view"),
         ("noise_models", "d435,kinect_v9", "unknown presets"),
+        ("mesh_left_fraction", -0.1, "mesh_left_fraction"),
     ],
 )
 def test_bad_scene_options_raise_config_error(field: str, value: object, match: str) -> None:

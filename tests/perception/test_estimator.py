@@ -73,6 +73,32 @@ def test_a_window_off_the_estimate_is_cropped_again_around_it(frames: list, tmp_
         assert second.found and np.isfinite(second.joints_Sc).all()
 
 
+def test_a_left_hand_is_the_mirrored_frames_right_hand(frames: list, tmp_path: Path) -> None:
+    """``hand="left"``: the frame mirrored left to right (intrinsics too), the right-hand
+    estimate on it, mirrored back: joints x -> -x, heatmaps and the crop window flipped."""
+    weights = write_tiny_weights(tmp_path)
+    right = DepthPoseEstimator.load(weights)
+    left = DepthPoseEstimator.load(weights, hand="left")
+    depth, _, _, intr = frames[0]
+    w = intr.width
+    mirrored = CameraIntrinsics(w, intr.height, intr.fx, intr.fy, w - 1 - intr.cx, intr.cy)
+    r = right.estimate(depth, intr)
+    lp = left.estimate(np.ascontiguousarray(depth[:, ::-1]), mirrored)
+    assert lp.found and r.found
+    np.testing.assert_allclose(lp.joints_Sc, r.joints_Sc * [-1.0, 1.0, 1.0], atol=1e-12)
+    np.testing.assert_array_equal(lp.heatmaps, r.heatmaps[..., ::-1])
+    np.testing.assert_array_equal(lp.alpha, r.alpha)
+    np.testing.assert_allclose(lp.crop.centre_Sc, r.crop.centre_Sc * [-1.0, 1.0, 1.0], atol=1e-12)
+    u0, v0, u1, v1 = r.crop.box
+    assert lp.crop.box == (w - 1 - u1, v0, w - 1 - u0, v1)
+    assert lp.crop.intrinsics == mirrored
+    # The window maps the mirrored network outputs onto the left hand's joints.
+    n = r.crop.from_camera(r.joints_Sc) * [-1.0, 1.0, 1.0]
+    np.testing.assert_allclose(lp.crop.to_camera(n), lp.joints_Sc, atol=1e-9)
+    with pytest.raises(ConfigError, match="hand"):
+        DepthPoseEstimator.load(weights, hand="both")
+
+
 def test_no_hand_is_an_answer_not_an_error(tiny: DepthPoseEstimator) -> None:
     intr = realsense_d435_depth()
     pose = tiny.estimate(np.zeros(intr.shape, dtype=np.uint16), intr)
