@@ -74,7 +74,7 @@ import numpy as np
 
 from handctl.body.hand import N_JOINTS, WRIST_NODES
 from handctl.body.skeleton import SegmentLengths
-from handctl.calibration.mount_refine import HEADING_KNOT_S
+from handctl.calibration.heading_knots import HEADING_KNOT_S
 from handctl.calibration.npose import calibrate_npose
 from handctl.calibration.segments import population_prior
 from handctl.calibration.segments_refined import SegmentTake, calibrate_segments_refined

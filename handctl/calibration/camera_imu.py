@@ -33,6 +33,13 @@ from typing import Any, Literal
 import numpy as np
 
 from handctl.calibration.apriltag import BoardSpec, BoardView, board_pose, detect_tags
+from handctl.calibration.heading_knots import (
+    HEADING_KNOT_S,
+    HEADING_WALK_DEG_PER_SQRT_S,
+    knot_times,
+    knot_weights,
+    walk_std_rad,
+)
 from handctl.calibration.npose import HEADING_STD_DEG, _moving_average, mean_rotation
 from handctl.calibration.streams import ImuTrack, load_imu_tracks
 from handctl.errors import CalibrationError, SessionFormatError
@@ -467,40 +474,50 @@ def _right(q: np.ndarray) -> np.ndarray:
 
 
 def _refine_heading(
-    A: np.ndarray, B: np.ndarray, X0: np.ndarray, psi0: float, prior_rad: float | None
-) -> tuple[np.ndarray, float, np.ndarray, np.ndarray]:
-    """Least squares over ``X = X0 Exp(a)`` and ``Y = Rz(psi)`` of the view residuals
-    ``Log(Y^T A_i X B_i^T)``, plus ``psi / prior_rad`` when a prior is given.
+    A: np.ndarray,
+    B: np.ndarray,
+    X0: np.ndarray,
+    psi0: float,
+    prior_rad: float | None,
+    W: np.ndarray,
+    walk_rad: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Least squares over ``X = X0 Exp(a)`` and the relative heading at K knots, ``psi_k``, of
+    the view residuals ``Log(Rz(psi(t_i))^T A_i X B_i^T)`` with ``psi(t_i) = W[i] @ psi``, plus
+    the prior ``psi_0 / prior_rad`` (when given) and the random walk
+    ``(psi_k+1 - psi_k) / walk_rad`` between knots.
 
-    Returns ``X``, ``psi``, the covariance (4, 4) of ``(a, psi)`` scaled by the residual
-    variance, and the per-view residual angles (N,) rad.
+    Returns ``X``, the knots' headings (K,) rad, the covariance (3 + K, 3 + K) of ``(a, psi)``
+    scaled by the residual variance, and the per-view residual angles (N,) rad.
     """
     from scipy.optimize import least_squares
 
-    n = A.shape[0]
+    n, k = W.shape
     Bt = np.swapaxes(B, -1, -2)
 
     def residual(p: np.ndarray) -> np.ndarray:
         X = X0 @ _exp(p[:3])
-        E = rotation_z(-p[3]) @ A @ X @ Bt
-        r = _log(E).reshape(-1)
+        E = rotation_z(-(W @ p[3:])) @ A @ X @ Bt
+        parts = [_log(E).reshape(-1)]
         if prior_rad is not None:
-            r = np.concatenate([r, [p[3] / prior_rad * sigma[0]]])
-        return r
+            parts.append([p[3] / prior_rad * sigma[0]])
+        if k > 1:
+            parts.append(np.diff(p[3:]) / walk_rad * sigma[0])
+        return np.concatenate(parts)
 
     # Per-axis view noise: from the Eq. 15 spread, refined once after the first solve.
     sigma = [max(float(np.std(_log(np.swapaxes(A, -1, -2) @ B @ X0.T), axis=0).mean()), 1e-6)]
-    p = np.array([0.0, 0.0, 0.0, psi0])
+    p = np.concatenate([np.zeros(3), np.full(k, psi0)])
     for _ in range(2):
         sol = least_squares(residual, p, method="lm", xtol=1e-14, ftol=1e-14)
         p = sol.x
         res = sol.fun[: 3 * n].reshape(n, 3)
-        sigma = [max(float(np.sqrt(np.mean(res**2) * 3 * n / max(3 * n - 4, 1))), 1e-9)]
+        sigma = [max(float(np.sqrt(np.mean(res**2) * 3 * n / max(3 * n - 3 - k, 1))), 1e-9)]
     J = sol.jac
     cov = np.linalg.pinv(J.T @ J) * sigma[0] ** 2
     X = X0 @ _exp(p[:3])
     angles = np.linalg.norm(res, axis=1)
-    return X, float(p[3]), cov, angles
+    return X, p[3:], cov, angles
 
 
 def calibrate_camera_imu(
@@ -509,6 +526,8 @@ def calibrate_camera_imu(
     min_views: int = 20,
     method: Literal["hand-eye", "eq15"] = "hand-eye",
     heading_prior_deg: float | None = math.sqrt(2.0) * HEADING_STD_DEG,
+    heading_knot_s: float | None = HEADING_KNOT_S,
+    heading_walk_deg_per_sqrt_s: float = HEADING_WALK_DEG_PER_SQRT_S,
 ) -> CameraImuCalibration:
     """Camera-to-head-IMU rotation ``R_Sh_Sc`` from board views with IMU orientations.
 
@@ -526,6 +545,11 @@ def calibrate_camera_imu(
         Prior standard deviation of the relative heading, degrees (two independent BNO055
         heading offsets of :data:`HEADING_STD_DEG` each); None: no prior (the heading is then
         determined by the head's tilt changes between views alone).
+    heading_knot_s : float or None, s
+        ``"hand-eye"``: spacing of the knots of the relative heading, piecewise linear in time
+        over the views (:mod:`handctl.calibration.heading_knots`); None: one constant heading.
+    heading_walk_deg_per_sqrt_s : float
+        Prior σ of the relative heading's change between knots per √s of their spacing.
 
     Returns
     -------
@@ -569,7 +593,11 @@ def calibrate_camera_imu(
     if prior is not None and abs(psi0) > 5 * prior:
         psi0 = 0.0
         X_cf = eq15_literal(usable)
-    X, psi, cov, resid = _refine_heading(A, B, X_cf, psi0, prior)
+    t_ns = np.array([v.t_ns for v in usable], dtype=np.int64)
+    knots = knot_times((int(t_ns.min()), int(t_ns.max())), heading_knot_s)
+    W = knot_weights(t_ns, knots)
+    walk = walk_std_rad(knots, heading_walk_deg_per_sqrt_s)
+    X, psi, cov, resid = _refine_heading(A, B, X_cf, psi0, prior, W, walk)
     # Covariance of a (perturbation in Sc) -> axes of Sh.
     C = X @ cov[:3, :3] @ X.T
     axes = np.degrees(np.sqrt(np.clip(np.diag(C), 0.0, None)))
@@ -579,6 +607,6 @@ def calibrate_camera_imu(
         views_used=len(usable),
         residual_deg=np.degrees(resid),
         method="hand-eye",
-        relative_heading_deg=math.degrees(psi),
+        relative_heading_deg=math.degrees(float(np.mean(W @ psi))),
         std_axes_deg=axes,
     )

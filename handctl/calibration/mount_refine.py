@@ -66,6 +66,13 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from handctl.body.skeleton import SEGMENT_NAMES, SegmentLengths, measurement_matrix
+from handctl.calibration.heading_knots import (
+    HEADING_KNOT_S,
+    HEADING_WALK_DEG_PER_SQRT_S,
+    knot_times,
+    knot_weights,
+    walk_std_rad,
+)
 from handctl.calibration.segments import (
     CHAIN_LOCATIONS,
     ORIENTATION_SMOOTHING_S,
@@ -107,17 +114,6 @@ HINGE_RATE_HZ = 10.0
 #: deg. It thins out still holds (the N-pose, where the flexion is constant and every sample
 #: repeats one constraint with correlated errors) to a sample or two, without the gyros.
 HINGE_MIN_TURN_DEG = 2.0
-#: Spacing of the heading knots, s: the relative headings are piecewise linear in time between
-#: knots this far apart. A BNO055's fused heading is not constant over a take (it follows the
-#: gyro while the sensor turns, with a gain error; magnetic disturbances pull it for seconds;
-#: ``handctl/sim/imu_model.py``): on simulated 40 s takes of the ``measured`` model the head
-#: IMU's heading error moves by 1.5-1.8° (1σ) about its mean, and one constant heading per IMU
-#: leaves segment errors of 7-24 mm (2 mm with the heading errors removed).
-HEADING_KNOT_S = 4.0
-#: Random walk of the relative headings between knots, deg/√s: the prior on the change from one
-#: knot to the next is ``HEADING_WALK_DEG_PER_SQRT_S * sqrt(spacing)`` (1° over 4 s), the
-#: heading-bias walk of the global EKF (:class:`~handctl.fusion.global_ekf.EkfNoise`).
-HEADING_WALK_DEG_PER_SQRT_S = 0.5
 
 
 _X = np.array([1.0, 0.0, 0.0])
@@ -210,22 +206,6 @@ def _unpack(p: FloatArray) -> tuple[FloatArray, dict[str, FloatArray], dict[str,
     knots = p[_N_FIXED:].reshape(-1, len(HEADING_KEYS))
     head = {k: knots[:, i] for i, k in enumerate(HEADING_KEYS)}
     return p[:_N_LEN], eps, head
-
-
-def _knot_weights(t_ns: np.ndarray, knots_ns: np.ndarray) -> FloatArray:
-    """Linear interpolation weights (N, K) of times ``t_ns`` between ``knots_ns`` (clamped)."""
-    K = knots_ns.shape[0]
-    W = np.zeros((t_ns.shape[0], K))
-    if K == 1:
-        W[:, 0] = 1.0
-        return W
-    x = np.clip(t_ns.astype(np.float64), knots_ns[0], knots_ns[-1])
-    hi = np.clip(np.searchsorted(knots_ns, x, side="right"), 1, K - 1)
-    frac = (x - knots_ns[hi - 1]) / (knots_ns[hi] - knots_ns[hi - 1])
-    rows = np.arange(t_ns.shape[0])
-    W[rows, hi - 1] = 1.0 - frac
-    W[rows, hi] = frac
-    return W
 
 
 class _Chain:
@@ -444,16 +424,14 @@ def refine_mounts(
         )
         if hinge_t.shape[0]:
             t_span = (min(t_span[0], int(hinge_t[0])), max(t_span[1], int(hinge_t[-1])))
-    n_knots = 1
-    if heading_knot_s is not None and t_span[1] > t_span[0]:
-        n_knots = max(1, math.ceil((t_span[1] - t_span[0]) / 1e9 / heading_knot_s)) + 1
-    knots_ns = np.linspace(t_span[0], t_span[1], n_knots)
+    knots_ns = knot_times(t_span, heading_knot_s)
+    n_knots = knots_ns.shape[0]
     chain = _Chain(
         R_G_S,
         R_B_S,
         check_rotation_matrix(R_Sh_Sc, "R_Sh_Sc", atol=1e-4),
         check_rotation_matrix(R_G_Bt, "R_G_Bt", atol=1e-4),
-        _knot_weights(m.t_ns, knots_ns),
+        knot_weights(m.t_ns, knots_ns),
     )
     sigma = np.sqrt(np.diagonal((noise or WristNoise()).covariance(m.alpha_wrist), 0, 1, 2))
     elbow: _Hinge | None = None
@@ -462,7 +440,7 @@ def refine_mounts(
             np.asarray(smoothed["upper_arm"].rotation_at(hinge_t)),
             np.asarray(smoothed["forearm"].rotation_at(hinge_t)),
             R_B_S,
-            _knot_weights(hinge_t, knots_ns),
+            knot_weights(hinge_t, knots_ns),
         )
     sigma_hinge = math.radians(hinge_std_deg)
     n_params = _N_FIXED + n_knots * len(HEADING_KEYS)
@@ -476,9 +454,7 @@ def refine_mounts(
             np.full(len(HEADING_KEYS), math.radians(heading_std_deg)),
         ]
     )
-    walk_std = math.radians(heading_walk_deg_per_sqrt_s) * math.sqrt(
-        max(float(knots_ns[-1] - knots_ns[0]), 1.0) / 1e9 / max(n_knots - 1, 1)
-    )
+    walk_std = walk_std_rad(knots_ns, heading_walk_deg_per_sqrt_s)
     n_head = len(HEADING_KEYS)
 
     def residuals(p: FloatArray) -> FloatArray:

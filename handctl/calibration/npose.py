@@ -68,9 +68,11 @@ TRUNK_STD_DEG = 1.0
 """Total-angle error of the offline trunk measurement ``R_G_Bt``, degrees (Sec. 5.1: an IMU
 aligned to the trunk, about 1°)."""
 
-HEADING_STD_DEG = 1.0
+HEADING_STD_DEG = 3.0
 """Standard deviation of a BNO055's heading offset about G's vertical, degrees (magnetometer
-referenced; roll and pitch are pinned by gravity)."""
+referenced; roll and pitch are pinned by gravity): what users measure after a power-on (about
+±3° 1σ repeatability of the fused yaw on a turntable, Adafruit forum 2017; the figures of
+``handctl/sim/imu_model.py``), not the datasheet's 1°."""
 
 NPOSE_DEVIATION_STD_DEG = 2.0
 """Natural deviation of a held segment from the ideal N-pose, degrees per axis (a person's arms

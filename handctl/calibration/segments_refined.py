@@ -20,7 +20,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from handctl.calibration.mount_refine import HEADING_KNOT_S, MountRefinement, refine_mounts
+from handctl.calibration.heading_knots import HEADING_KNOT_S
+from handctl.calibration.mount_refine import MountRefinement, refine_mounts
 from handctl.calibration.segments import (
     SegmentCalibration,
     SegmentMeasurements,

@@ -39,11 +39,13 @@ def _synthetic_views(
     head_tilt_deg: float,
     heading_deg: tuple[float, float],
     noise_deg: float,
+    drift_deg_per_s: float = 0.0,
 ) -> list[BoardView]:
-    """Views of a board held in front of a head camera; the IMUs carry heading offsets."""
+    """Views 2 s apart of a board held in front of a head camera; the IMUs carry heading
+    offsets, the board IMU's drifting by ``drift_deg_per_s``."""
     psi_h, psi_p = (math.radians(a) for a in heading_deg)
     views = []
-    for _ in range(n):
+    for i in range(n):
         tilt = np.radians(head_tilt_deg) * rng.uniform(-1.0, 1.0, 3)
         R_G_Sc = rotation_z(1.0) @ rotation_x(-2.2) @ _exp(tilt)
         R_Sc_Sp = _exp(np.radians(35.0) * rng.uniform(-1.0, 1.0, 3))
@@ -51,7 +53,8 @@ def _synthetic_views(
         R_G_Sp = R_G_Sc @ R_Sc_Sp
         noise = np.radians(noise_deg)
         meas_h = rotation_z(psi_h) @ R_G_Sh @ _exp(noise * rng.normal(size=3))
-        meas_p = rotation_z(psi_p) @ R_G_Sp @ _exp(noise * rng.normal(size=3))
+        drift = math.radians(drift_deg_per_s * 2.0 * i)
+        meas_p = rotation_z(psi_p + drift) @ R_G_Sp @ _exp(noise * rng.normal(size=3))
         centres = rng.normal(size=(4, 3))
         views.append(
             BoardView(
@@ -62,6 +65,7 @@ def _synthetic_views(
                 ids=np.arange(4),
                 centres_Sp=centres - centres.mean(axis=0),
                 centres_Sc=(centres - centres.mean(axis=0)) @ R_Sc_Sp.T,
+                t_ns=int(2e9 * i),
                 R_G_Sh=meas_h,
                 R_G_Sp=meas_p,
             )
@@ -89,17 +93,43 @@ def test_hand_eye_recovers_x_and_the_relative_heading() -> None:
     assert np.allclose(back.R_Sh_Sc, hand_eye.R_Sh_Sc, atol=1e-12) and back.method == "hand-eye"
 
 
+def test_a_drifting_relative_heading_is_followed_by_its_knots() -> None:
+    """A BNO055's heading drifts while it turns (the board's: 0.15 °/s here, 7° over the 48 s
+    take, on top of 4° of offsets): a constant relative heading leaves X degrees off; the
+    piecewise-linear heading (a knot every 4 s) follows the drift."""
+    rng = np.random.default_rng(14)
+    X = _exp(rng.normal(size=3))
+    views = _synthetic_views(
+        rng,
+        X,
+        25,
+        head_tilt_deg=15.0,
+        heading_deg=(-2.0, 2.0),
+        noise_deg=0.05,
+        drift_deg_per_s=0.15,
+    )
+    constant = calibrate_camera_imu(views, heading_knot_s=None)
+    knots = calibrate_camera_imu(views)
+    assert math.degrees(rotation_angle(constant.R_Sh_Sc, X)) > 0.5
+    assert np.median(constant.residual_deg) > 1.0
+    assert math.degrees(rotation_angle(knots.R_Sh_Sc, X)) < 0.3
+    assert np.median(knots.residual_deg) < 0.2
+    # The mean relative heading over the views (head minus board): -4° less half the drift.
+    assert abs(knots.relative_heading_deg + (4.0 + 0.15 * 24)) < 0.3
+
+
 def test_hand_eye_without_head_tilt_falls_back_to_the_prior() -> None:
     # A head that never tilts cannot tell X's turn about the vertical from the relative
     # heading: the prior then holds the heading near 0 (the Eq. 15 answer) and the stated
-    # uncertainty says so.
+    # uncertainty says so. (The knots between views follow the views' own noise, 0.05°, so the
+    # mean heading over the views lies within a few tenths of a degree of the first knot's 0.)
     rng = np.random.default_rng(12)
     X = _exp(rng.normal(size=3))
     views = _synthetic_views(rng, X, 25, head_tilt_deg=0.0, heading_deg=(0.4, 0.0), noise_deg=0.05)
     eq15 = calibrate_camera_imu(views, method="eq15")
     cal = calibrate_camera_imu(views)
-    assert abs(cal.relative_heading_deg) < 0.05
-    assert math.degrees(rotation_angle(cal.R_Sh_Sc, eq15.R_Sh_Sc)) < 0.05
+    assert abs(cal.relative_heading_deg) < 0.3
+    assert math.degrees(rotation_angle(cal.R_Sh_Sc, eq15.R_Sh_Sc)) < 0.3
     assert cal.std_deg > 1.0
 
 
