@@ -589,7 +589,16 @@ def _global(s: Mapping[str, Any]) -> str:
             ),
             (
                 "Hand-measured / auto-calibrated body",
-                _fmt(s.get("manual_over_auto_occluded"), "× the blind error", 2),
+                _join(
+                    [
+                        _fmt(
+                            s.get("manual_over_auto_occluded_headed"),
+                            "× the blind error with the learnt heading offsets",
+                            2,
+                        ),
+                        _fmt(s.get("manual_over_auto_occluded"), "× without them", 2),
+                    ]
+                ),
             ),
             (
                 "Camera updates accepted",

@@ -242,6 +242,26 @@ def _occluded_mean(s: Mapping[str, Any], source: str) -> float | None:
     return number(get(s, "position_error_m", source, "occluded", "mean"))
 
 
+def _imu_only(s: Mapping[str, Any]) -> tuple[float | None, float | None]:
+    """Occluded means of the manual and auto IMU-only skeletons, m: the ``_headed`` ones (each
+    IMU corrected by the heading bias the global EKF learnt) when the metrics have them, else
+    the raw ones (metrics written before heading biases; the paper's filter)."""
+    if _occluded_mean(s, "imu_auto_headed") is not None:
+        return _occluded_mean(s, "imu_manual_headed"), _occluded_mean(s, "imu_auto_headed")
+    return _occluded_mean(s, "imu_manual"), _occluded_mean(s, "imu_auto")
+
+
+def _imu_only_detail(s: Mapping[str, Any]) -> str:
+    manual, auto = _imu_only(s)
+    parts = [
+        f"{k} {'n/a' if v is None else m_as_cm(v)}" for k, v in (("manual", manual), ("auto", auto))
+    ]
+    if _occluded_mean(s, "imu_auto_headed") is not None:
+        raw = _ratio(_occluded_mean(s, "imu_manual"), _occluded_mean(s, "imu_auto"))
+        parts.append(f"without heading offsets {'n/a' if raw is None else times(raw)}")
+    return ", ".join(parts)
+
+
 def _npose(location: str) -> Target:
     where = location.replace("_", " ")
     return Target(
@@ -421,21 +441,16 @@ TARGETS: tuple[Target, ...] = (
     Target(
         "global",
         "IMU-only error, manual / auto-calibrated segments (occluded mean)",
-        lambda s: _ratio(_occluded_mean(s, "imu_manual"), _occluded_mean(s, "imu_auto")),
+        lambda s: _ratio(*_imu_only(s)),
         2.5,
         True,
         times,
-        detail=lambda s: ", ".join(
-            f"{k} {'n/a' if v is None else m_as_cm(v)}"
-            for k, v in (
-                ("manual", _occluded_mean(s, "imu_manual")),
-                ("auto", _occluded_mean(s, "imu_auto")),
-            )
-        ),
+        detail=_imu_only_detail,
         issue=6,
         title="Auto-calibration against a tape measure",
         what="How many times larger the blind-camera position error is with hand-measured "
-        "segment lengths than with the automatically calibrated ones.",
+        "segment lengths than with the automatically calibrated ones (the IMU-only skeletons "
+        "with the heading offsets the filter learnt while the camera saw the hand).",
         paper="2.72× (15.68 / 5.77 cm, Sec. 6.2)",
     ),
     Target(

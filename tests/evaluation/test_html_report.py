@@ -324,6 +324,25 @@ def test_missing_and_truthless_sections_are_marked(tmp_path: Path) -> None:
     assert rows["real-time factor"].status == "pass"  # timing needs no truth
 
 
+def test_the_tape_measure_target_reads_the_headed_skeletons() -> None:
+    """With heading offsets learnt by the filter in the metrics (``imu_*_headed``), the target
+    compares those skeletons and names the raw ratio beside them; without, the raw ones."""
+    name = "IMU-only error, manual / auto-calibrated segments (occluded mean)"
+    metrics = full_metrics()
+    raw = {r.figure: r for r in summary_rows(metrics)}[name]
+    pos = metrics["global"]["position_error_m"]
+    pos["imu_auto_headed"] = {"occluded": {"mean": 0.012}}
+    pos["imu_manual_headed"] = {"occluded": {"mean": 0.036}}
+    headed = {r.figure: r for r in summary_rows(metrics)}[name]
+    assert headed.value == pytest.approx(3.0) and headed.status == "pass"
+    assert "manual 3.60 cm" in headed.shown and "auto 1.20 cm" in headed.shown
+    assert f"without heading offsets {raw.value:.2f}×" in headed.shown
+    pos["imu_manual_headed"]["occluded"]["mean"] = 0.024
+    failing = {r.figure: r for r in summary_rows(metrics)}[name]
+    assert failing.value == pytest.approx(2.0) and failing.status == "fail"
+    assert raw.value == pytest.approx(3.0) and "without" not in raw.shown
+
+
 def test_pass_fail_marks(tmp_path: Path) -> None:
     metrics = full_metrics()
     rows = summary_rows(metrics)
