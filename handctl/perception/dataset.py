@@ -76,6 +76,11 @@ class DataConfig:
         "probability that a mesh hand holding nothing takes a motion-library posture (perturbed) "
         "instead of uniform angles",
     )
+    mesh_open_prob: float = doc_field(
+        0.0,
+        "probability that a mesh hand holding nothing and not taking a library posture is an "
+        "open hand (most digits near full extension, abductions over their whole range)",
+    )
     mesh_left_fraction: float = doc_field(
         0.2,
         "share of mesh hands that are left hands (the right mesh mirrored, labels mirrored too); "
@@ -95,11 +100,13 @@ class DataConfig:
             self.mesh_fraction,
             self.negative_fraction,
             self.mesh_posture_prob,
+            self.mesh_open_prob,
             self.mesh_left_fraction,
         )
         if not all(0.0 <= x <= 1.0 for x in shares):
             raise ConfigError(
-                "data mesh_fraction, negative_fraction, mesh_posture_prob and mesh_left_fraction "
+                "data mesh_fraction, negative_fraction, mesh_posture_prob, mesh_open_prob and "
+                "mesh_left_fraction "
                 f"must lie in [0, 1], got {', '.join(f'{x:g}' for x in shares)}"
             )
         if self.mesh_fraction + self.negative_fraction > 1.0:
@@ -303,6 +310,7 @@ def _render_scenes(
     options = SceneOptions(
         view=config.mesh_view,
         posture_prob=config.mesh_posture_prob,
+        open_prob=config.mesh_open_prob,
         left_fraction=config.mesh_left_fraction,
     )
     for _ in range(n_mesh):
@@ -361,6 +369,7 @@ def _scene_tag(config: DataConfig) -> str:
         f"_m{config.mesh_fraction:g}{config.mesh_view[0]}_q{config.negative_fraction:g}"
         f"_c{noise:04x}_w2"
         + (f"_p{config.mesh_posture_prob:g}" if config.mesh_posture_prob else "")
+        + (f"_o{config.mesh_open_prob:g}" if config.mesh_open_prob else "")
         + (f"_l{config.mesh_left_fraction:g}" if config.mesh_left_fraction != 0.2 else "")
     )
 

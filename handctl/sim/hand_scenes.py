@@ -20,7 +20,9 @@ Viewpoints (``view``):
 In both, the forearm roll (palm or back towards the camera), wrist flexion and deviation are
 drawn over their whole range. Finger poses are uniform within ``ANGLE_LIMITS`` (the wide prior),
 or a grasp around the held object, or (``posture_prob``) a perturbed posture of the motion
-library (:func:`library_angles`: open and spread hands, pointing, fists, the 33 grasps).
+library (:func:`library_angles`: open and spread hands, pointing, fists, the 33 grasps), or
+(``open_prob``) an open hand (:func:`open_hand_angles`: most digits near full extension, every
+abduction over its whole range), the hand real datasets show most and uniform angles rarely give.
 A left hand is the right one mirrored (x -> -x in Sc).
 
 Simulator truth (the joints, the labels of the render) leaves this module only as training
@@ -38,6 +40,7 @@ import numpy as np
 from handctl.body.hand import (
     ANGLE_INDEX,
     ANGLE_LIMITS,
+    ANGLES,
     PALM_NODE,
     HandShape,
     forward_kinematics,
@@ -75,6 +78,9 @@ class SceneOptions:
     posture_prob : float
         Probability that a hand holding nothing takes a posture of the motion library
         (:func:`library_angles`) rather than angles drawn uniformly within the limits.
+    open_prob : float
+        Probability that a hand holding nothing and not taking a library posture is an open
+        hand (:func:`open_hand_angles`) rather than uniform angles.
     """
 
     view: str = "any"
@@ -86,6 +92,7 @@ class SceneOptions:
     other_hand_prob: float = 0.1
     grasp_prob: float = 0.6
     posture_prob: float = 0.0
+    open_prob: float = 0.0
 
     def __post_init__(self) -> None:
         if self.view not in VIEWS:
@@ -99,6 +106,7 @@ class SceneOptions:
             self.other_hand_prob,
             self.grasp_prob,
             self.posture_prob,
+            self.open_prob,
         )
         if not all(0.0 <= p <= 1.0 for p in probs):
             raise ConfigError(f"scene probabilities must lie in [0, 1], got {probs}")
@@ -205,6 +213,30 @@ def library_angles(rng: np.random.Generator) -> np.ndarray:
         a = grasp_for_object(grasp, grasp.object_size_m * rng.uniform(0.6, 1.6))
     a = a + rng.normal(0.0, POSTURE_NOISE_RAD, a.shape)
     return np.clip(a, ANGLE_LIMITS[:, 0], ANGLE_LIMITS[:, 1])
+
+
+#: Share of each flexion's range, from its lower (extended) limit, that an extended digit of
+#: :func:`open_hand_angles` takes its flexion from.
+OPEN_FLEX_SHARE = 0.2
+#: Probability that a digit of :func:`open_hand_angles` is extended (else: uniform angles).
+OPEN_DIGIT_PROB = 0.8
+
+_FLEX = np.array([a.kind == "flex" for a in ANGLES])
+_DIGIT = np.array([a.finger for a in ANGLES])
+
+
+def open_hand_angles(rng: np.random.Generator) -> np.ndarray:
+    """H_G angles (21,) rad of an open hand: each digit extended with probability
+    :data:`OPEN_DIGIT_PROB` (its flexions within the first :data:`OPEN_FLEX_SHARE` of their
+    range, from the hyperextended limit), else uniform; every abduction and the thumb's rotation
+    uniform over their whole range (spread or together), so within the limits throughout.
+    """
+    lo, hi = ANGLE_LIMITS[:, 0], ANGLE_LIMITS[:, 1]
+    a = rng.uniform(lo, hi)
+    extended = {d: bool(rng.random() < OPEN_DIGIT_PROB) for d in dict.fromkeys(_DIGIT)}
+    near = _FLEX & np.array([extended[d] for d in _DIGIT])
+    a[near] = rng.uniform(lo[near], lo[near] + OPEN_FLEX_SHARE * (hi[near] - lo[near]))
+    return a
 
 
 def _mesh_triangles(
@@ -326,6 +358,8 @@ def sample_hand_scene(
         angles = grasp_angles(rng)
     elif not holds and opts.posture_prob > 0 and rng.random() < opts.posture_prob:
         angles = library_angles(rng)
+    elif not holds and opts.open_prob > 0 and rng.random() < opts.open_prob:
+        angles = open_hand_angles(rng)
     else:
         angles = sample_angles(rng)
     mesh_shape = MeshShape(girth=rng.uniform(0.85, 1.2), palm_thickness=rng.uniform(0.8, 1.25))

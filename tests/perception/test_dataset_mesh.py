@@ -117,6 +117,7 @@ def test_right_hands_only_is_its_own_cache(tmp_path: Path) -> None:
         ("mesh_view", "overhead", "mesh_view"),
         ("noise_models", "d435,kinect_v9", "unknown presets"),
         ("mesh_left_fraction", -0.1, "mesh_left_fraction"),
+        ("mesh_open_prob", 1.1, "mesh_open_prob"),
     ],
 )
 def test_bad_scene_options_raise_config_error(field: str, value: object, match: str) -> None:

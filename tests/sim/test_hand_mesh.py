@@ -28,6 +28,7 @@ from handctl.sim.hand_scenes import (
     SceneOptions,
     grasp_angles,
     library_angles,
+    open_hand_angles,
     sample_empty_scene,
     sample_hand_scene,
 )
@@ -159,6 +160,32 @@ def test_library_angles_lie_near_the_library_postures_within_limits() -> None:
     assert np.median([nearest(sample_angles(rng))[1] for _ in range(60)]) > 0.3
 
 
+def test_open_hands_reach_out_and_spread_within_limits() -> None:
+    """Open hands: every long finger's tip near its full reach from the wrist far more often
+    than among uniform angles, with the abductions still over their whole range."""
+    shape = default_hand_shape()
+    rng = np.random.default_rng(4)
+    opened = np.stack([open_hand_angles(rng) for _ in range(200)])
+    uniform = sample_angles(rng, 200)
+    assert np.all((opened >= ANGLE_LIMITS[:, 0]) & (opened <= ANGLE_LIMITS[:, 1]))
+    full = forward_kinematics(np.zeros(N_ANGLES), shape)
+    tips = [JOINT_INDEX[f"{f}_j3"] for f in ("index", "middle", "ring", "pinky")]
+
+    def all_reach(angles: np.ndarray) -> float:
+        j = forward_kinematics(angles, shape)
+        w = j[:, list(WRIST_NODES)].mean(axis=1, keepdims=True)
+        reach = np.linalg.norm(j[:, tips] - w, axis=2)
+        rest = np.linalg.norm(full[tips] - full[list(WRIST_NODES)].mean(axis=0), axis=1)
+        return float(np.mean(np.all(reach > 0.9 * rest, axis=1)))
+
+    assert all_reach(opened) > 0.3
+    assert all_reach(uniform) < 0.05
+    for name in ("index_mcp_abd", "pinky_mcp_abd", "thumb_cmc_abd"):
+        k = ANGLE_INDEX[name]
+        span = np.ptp(opened[:, k]) / (ANGLE_LIMITS[k, 1] - ANGLE_LIMITS[k, 0])
+        assert span > 0.9
+
+
 @pytest.mark.parametrize("kind", EMPTY_KINDS)
 def test_empty_scenes_hold_no_hand(kind: str) -> None:
     rng = np.random.default_rng(5)
@@ -174,6 +201,8 @@ def test_scene_options_are_checked() -> None:
         SceneOptions(view="overhead")
     with pytest.raises(ConfigError, match="probabilities"):
         SceneOptions(torso_prob=1.5)
+    with pytest.raises(ConfigError, match="probabilities"):
+        SceneOptions(open_prob=-0.5)
     with pytest.raises(ConfigError, match="kind"):
         sample_empty_scene(np.random.default_rng(0), "sofa")
 
