@@ -16,7 +16,13 @@ on SO(3),
 
 solved here in closed form (quaternion stacking, smallest singular vector) and then refined by
 nonlinear least squares with ``Y`` a rotation about the vertical (the physics of the heading
-error) and a prior on that angle from the IMUs' stated heading accuracy. When the head barely
+error) and a prior on that angle from the heading repeatability BNO055 users measure.
+Departure from a constant ``Y``: a BNO055's fused heading drifts while it turns and is pulled
+by magnetic disturbances, and the board turns a lot during the take, so the refinement lets the
+angle vary over the take, ``Y_i = Rz(psi(t_i))`` piecewise linear in time with a random-walk
+prior between knots (:mod:`handctl.calibration.heading_knots`, as the arm chain's refinement
+does); on simulated takes under the ``measured`` IMU model a constant ``Y`` left ``X`` up to
+4.6° off, the knots 0.1-0.2°. When the head barely
 tilts between views the data cannot separate ``X``'s rotation about the vertical from the
 relative heading; the prior then keeps the answer at the Eq. 15 value instead of letting it
 wander, and the reported ``std_deg`` says how well each part is determined.
@@ -100,7 +106,7 @@ class CameraImuCalibration:
         ``"hand-eye"`` or ``"eq15"``.
     relative_heading_deg : float
         Estimated heading of the board IMU's global frame relative to the head IMU's, degrees
-        (0 for ``"eq15"``, which assumes it).
+        (``R_Gh_Gp``), its mean over the views (0 for ``"eq15"``, which assumes it).
     std_axes_deg : (3,) float64
         Standard deviation of ``R_Sh_Sc`` per axis of the head-IMU frame, degrees.
     """
@@ -586,6 +592,10 @@ def calibrate_camera_imu(
         )
     if method != "hand-eye":
         raise CalibrationError(f"unknown camera-IMU method {method!r}; use 'hand-eye' or 'eq15'")
+    if not heading_walk_deg_per_sqrt_s > 0:
+        raise CalibrationError(
+            f"heading_walk_deg_per_sqrt_s must be > 0, got {heading_walk_deg_per_sqrt_s}"
+        )
     X_cf, Y_cf, _ = hand_eye_closed_form(A, B)
     # Start from the closed form's X and the heading part of its Y.
     psi0 = math.atan2(Y_cf[1, 0], Y_cf[0, 0])
