@@ -338,12 +338,12 @@ def eval_depth(
     from handctl.cli._console import console, task_progress
     from handctl.evaluation.depth_dataset import evaluate_depth_dataset
     from handctl.perception.datasets.registry import open_dataset, parse_spec
-    from handctl.perception.estimator import DepthPoseEstimator
+    from handctl.perception.estimator import HANDS, DepthPoseEstimator
 
     if estimator_name not in ("depth", "mediapipe"):
         raise typer.BadParameter("--estimator must be depth or mediapipe")
-    if hand not in ("right", "left"):
-        raise typer.BadParameter("--hand must be right or left")
+    if hand not in HANDS:
+        raise typer.BadParameter(f"--hand must be one of {', '.join(HANDS)}")
     if hand != "right" and estimator_name == "mediapipe":
         raise typer.BadParameter("--hand left goes with the depth estimator")
     kind, folder, _ = parse_spec(dataset)

@@ -51,14 +51,14 @@ def pose(
 
     from handctl.cli._console import console, task_progress
     from handctl.evaluation.pose_frames import depth_images, pose_frames
-    from handctl.perception.estimator import DepthPoseEstimator
+    from handctl.perception.estimator import HANDS, DepthPoseEstimator
 
     if not depth_scale > 0:
         raise typer.BadParameter("--depth-scale must be positive")
     if estimator_name not in ("depth", "mediapipe"):
         raise typer.BadParameter("--estimator must be depth or mediapipe")
-    if hand not in ("right", "left"):
-        raise typer.BadParameter("--hand must be right or left")
+    if hand not in HANDS:
+        raise typer.BadParameter(f"--hand must be one of {', '.join(HANDS)}")
     if hand != "right" and estimator_name == "mediapipe":
         raise typer.BadParameter("--hand left goes with the depth estimator")
     if (estimator_name == "mediapipe") != (rgb is not None):

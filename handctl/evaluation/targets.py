@@ -242,21 +242,23 @@ def _occluded_mean(s: Mapping[str, Any], source: str) -> float | None:
     return number(get(s, "position_error_m", source, "occluded", "mean"))
 
 
-def _imu_only(s: Mapping[str, Any]) -> tuple[float | None, float | None]:
-    """Occluded means of the manual and auto IMU-only skeletons, m: the ``_headed`` ones (each
-    IMU corrected by the heading bias the global EKF learnt) when the metrics have them, else
-    the raw ones (metrics written before heading biases; the paper's filter)."""
-    if _occluded_mean(s, "imu_auto_headed") is not None:
-        return _occluded_mean(s, "imu_manual_headed"), _occluded_mean(s, "imu_auto_headed")
-    return _occluded_mean(s, "imu_manual"), _occluded_mean(s, "imu_auto")
+def _imu_only(s: Mapping[str, Any]) -> tuple[float | None, float | None, bool]:
+    """Occluded means of the manual and auto IMU-only skeletons, m, and whether they are the
+    ``_headed`` ones (each IMU corrected by the heading bias the global EKF learnt), which are
+    taken when the metrics have them; else the raw ones (metrics written before heading biases;
+    the paper's filter)."""
+    auto = _occluded_mean(s, "imu_auto_headed")
+    if auto is not None:
+        return _occluded_mean(s, "imu_manual_headed"), auto, True
+    return _occluded_mean(s, "imu_manual"), _occluded_mean(s, "imu_auto"), False
 
 
 def _imu_only_detail(s: Mapping[str, Any]) -> str:
-    manual, auto = _imu_only(s)
+    manual, auto, headed = _imu_only(s)
     parts = [
         f"{k} {'n/a' if v is None else m_as_cm(v)}" for k, v in (("manual", manual), ("auto", auto))
     ]
-    if _occluded_mean(s, "imu_auto_headed") is not None:
+    if headed:
         raw = _ratio(_occluded_mean(s, "imu_manual"), _occluded_mean(s, "imu_auto"))
         parts.append(f"without heading offsets {'n/a' if raw is None else times(raw)}")
     return ", ".join(parts)
@@ -441,7 +443,7 @@ TARGETS: tuple[Target, ...] = (
     Target(
         "global",
         "IMU-only error, manual / auto-calibrated segments (occluded mean)",
-        lambda s: _ratio(*_imu_only(s)),
+        lambda s: _ratio(*_imu_only(s)[:2]),
         2.5,
         True,
         times,

@@ -22,8 +22,7 @@ hand it shows, and mirroring the result back (``hand="left"``); the joints keep 
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -215,10 +214,10 @@ class DepthPoseEstimator:
         """
         if hints_Sc is not None and len(hints_Sc) != len(frames):
             raise ShapeError(f"{len(hints_Sc)} hints for {len(frames)} frames")
-        if self.hand == "right":
-            return self._estimate_right(frames, intrinsics, hints_Sc)
         for frame in frames:
             check_frame(frame, intrinsics)
+        if self.hand == "right":
+            return self._estimate_right(frames, intrinsics, hints_Sc)
         mirrored = _mirror_intrinsics(intrinsics)
         hints = None if hints_Sc is None else [None if h is None else _flip_x(h) for h in hints_Sc]
         poses = self._estimate_right([f[:, ::-1] for f in frames], mirrored, hints)
@@ -230,10 +229,9 @@ class DepthPoseEstimator:
         intrinsics: CameraIntrinsics,
         hints_Sc: list[np.ndarray | None] | None,
     ) -> list[DepthPose]:
-        """:meth:`estimate_batch` of a right hand."""
+        """:meth:`estimate_batch` of a right hand, on frames already checked."""
         crops: list[tuple[HandCrop, np.ndarray]] = []
         for i, frame in enumerate(frames):
-            check_frame(frame, intrinsics)
             hint = None if hints_Sc is None else hints_Sc[i]
             crops.append(crop_hand(frame, intrinsics, hint, input_size=self.config.input_size))
         found = [i for i, (c, _) in enumerate(crops) if c.found]
@@ -301,7 +299,7 @@ def _flip_x(p_Sc: np.ndarray) -> np.ndarray:
 
 def _mirror_intrinsics(intr: CameraIntrinsics) -> CameraIntrinsics:
     """The intrinsics of the frame mirrored left to right (``u -> W - 1 - u``)."""
-    return dataclasses.replace(intr, cx=intr.width - 1 - intr.cx)
+    return replace(intr, cx=intr.width - 1 - intr.cx)
 
 
 def _mirror_pose(pose: DepthPose, intr: CameraIntrinsics) -> DepthPose:
@@ -310,13 +308,13 @@ def _mirror_pose(pose: DepthPose, intr: CameraIntrinsics) -> DepthPose:
     u0, v0, u1, v1 = c.box
     centre = np.array(c.centre_uvz, dtype=np.float64)
     centre[0] = intr.width - 1 - centre[0]
-    crop = dataclasses.replace(
+    crop = replace(
         c,
         centre_uvz=centre,
         box=(intr.width - 1 - u1, v0, intr.width - 1 - u0, v1),
         intrinsics=intr,
     )
-    return dataclasses.replace(
+    return replace(
         pose,
         joints_Sc=_flip_x(pose.joints_Sc),
         heatmaps=np.ascontiguousarray(pose.heatmaps[..., ::-1]),

@@ -41,6 +41,7 @@ from handctl.body.hand import (
     ANGLE_INDEX,
     ANGLE_LIMITS,
     ANGLES,
+    FINGERS,
     PALM_NODE,
     HandShape,
     forward_kinematics,
@@ -222,7 +223,7 @@ OPEN_FLEX_SHARE = 0.2
 OPEN_DIGIT_PROB = 0.8
 
 _FLEX = np.array([a.kind == "flex" for a in ANGLES])
-_DIGIT = np.array([a.finger for a in ANGLES])
+_DIGIT = np.array([FINGERS.index(a.finger) for a in ANGLES])  # 0..4: thumb..pinky
 
 
 def open_hand_angles(rng: np.random.Generator) -> np.ndarray:
@@ -233,8 +234,7 @@ def open_hand_angles(rng: np.random.Generator) -> np.ndarray:
     """
     lo, hi = ANGLE_LIMITS[:, 0], ANGLE_LIMITS[:, 1]
     a = rng.uniform(lo, hi)
-    extended = {d: bool(rng.random() < OPEN_DIGIT_PROB) for d in dict.fromkeys(_DIGIT)}
-    near = _FLEX & np.array([extended[d] for d in _DIGIT])
+    near = _FLEX & (rng.random(len(FINGERS)) < OPEN_DIGIT_PROB)[_DIGIT]
     a[near] = rng.uniform(lo[near], lo[near] + OPEN_FLEX_SHARE * (hi[near] - lo[near]))
     return a
 
