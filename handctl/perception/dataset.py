@@ -365,9 +365,11 @@ def _scene_tag(config: DataConfig) -> str:
     if config.mesh_fraction == 0 and config.negative_fraction == 0:
         return ""
     noise = zlib.crc32(config.noise_models.encode()) & 0xFFFF
+    # _wN: the scene renderer's version, bumped when the same options render other frames (2:
+    # training_crop's windows; 3: broader fingers, the Kinect's edge spread).
     return (
         f"_m{config.mesh_fraction:g}{config.mesh_view[0]}_q{config.negative_fraction:g}"
-        f"_c{noise:04x}_w2"
+        f"_c{noise:04x}_w3"
         + (f"_p{config.mesh_posture_prob:g}" if config.mesh_posture_prob else "")
         + (f"_o{config.mesh_open_prob:g}" if config.mesh_open_prob else "")
         + (f"_l{config.mesh_left_fraction:g}" if config.mesh_left_fraction != 0.2 else "")

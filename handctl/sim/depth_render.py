@@ -355,7 +355,10 @@ class DepthNoise:
         render focal length (384.2 px, the D435 depth stream) as an equivalent baseline of
         0.113 m so that shadows and steps have the Kinect's width in metres. Axial noise
         1.4 mm z^2 (Khoshelham & Elberink 2012), disparity in 1/8 px steps, range 0.5-4 m, the
-        projector's shadow beside every near edge, flying pixels rare.
+        projector's shadow beside every near edge, flying pixels rare. Its depth comes from
+        correlating a window of the speckle pattern, which spreads the near side of an edge over
+        the far side as stereo block matching does: up to 2 px at the render geometry (about
+        3 px of the Kinect's own 580 px focal length, 2-4 mm at arm's length).
         """
         return cls(
             baseline_m=0.113,
@@ -368,6 +371,7 @@ class DepthNoise:
             hole_size_px=3,
             flying_pixel_prob=0.1,
             disparity_step_px=0.125,
+            edge_fattening_px=2,
             field_seed=20211,
         )
 

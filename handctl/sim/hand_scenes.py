@@ -57,6 +57,13 @@ from handctl.sim.hand_postures import GRASPS, HAND_POSES, grasp_for_object
 VIEWS: tuple[str, ...] = ("egocentric", "frontal", "any")
 
 _FOREARM_LENGTH_M = 0.26
+#: Range of the per-scene finger girth (:class:`~handctl.sim.hand_mesh.MeshShape`): at 1.0 the
+#: scaled WebXR mesh's middle finger is 16-17 mm across its PIP joint for a 0.18-0.20 m hand, at
+#: 1.35 about 22 mm; hand anthropometry puts the third digit's PIP breadth at about 18-21 mm
+#: (women to men), and real depth cameras widen a finger further by their edge spread. The
+#: earlier 0.85-1.2 drew fingers thinner than real ones, and the network trained on them read
+#: two real fingers touching as one.
+GIRTH_RANGE: tuple[float, float] = (1.0, 1.35)
 _OCC = int(Surface.OCCLUDER)
 _BG = int(Surface.BACKGROUND)
 
@@ -362,7 +369,7 @@ def sample_hand_scene(
         angles = open_hand_angles(rng)
     else:
         angles = sample_angles(rng)
-    mesh_shape = MeshShape(girth=rng.uniform(0.85, 1.2), palm_thickness=rng.uniform(0.8, 1.25))
+    mesh_shape = MeshShape(girth=rng.uniform(*GIRTH_RANGE), palm_thickness=rng.uniform(0.8, 1.25))
     mirror = bool(rng.random() < opts.left_fraction)
     tris = [_mesh_triangles(angles, shape, placement, mesh_shape, mirror)]
     labels = [np.full(len(tris[0]), int(Surface.HAND))]

@@ -440,6 +440,26 @@ def test_edge_fattening_spreads_the_near_side_over_the_far_side() -> None:
     assert ys.min() >= box_ys.min() - 3 and ys.max() <= box_ys.max() + 3
 
 
+@pytest.mark.parametrize(
+    ("camera", "spreads"), [("kinect_v1", True), ("d4xx", True), ("sr300", False)]
+)
+def test_window_matching_cameras_widen_near_silhouettes(camera: str, spreads: bool) -> None:
+    # Structured light (Kinect v1) and active stereo (D4xx) both correlate windows of the
+    # pattern: a finger in front of the room reads wider than it is. Coded light does not.
+    box = Box(np.array([0.0, 0.0, 0.6]), np.eye(3), np.array([0.02, 0.08, 0.02]))
+    scene = Scene(boxes=[box], planes=WALL_2M)
+    quiet = dict(subpixel=0.0, hole_fraction=0.0, stereo_shadow=False, flying_pixel_prob=0.0)
+    preset = replace(DepthNoise.preset(camera), speckle_fraction=0.0, multipath_m=0.0, **quiet)
+    plain = np.count_nonzero(
+        render_depth(scene, INTR, rng(), replace(preset, edge_fattening_px=0)).depth_mm < 1000
+    )
+    widest = max(
+        np.count_nonzero(render_depth(scene, INTR, rng(seed), preset).depth_mm < 1000)
+        for seed in range(4)
+    )
+    assert (widest > plain) == spreads
+
+
 def test_multipath_pushes_silhouettes_back_but_not_the_inside() -> None:
     box = Box(np.array([0.0, 0.0, 0.5]), np.eye(3), np.array([0.06, 0.06, 0.02]))
     scene = Scene(boxes=[box], planes=WALL_2M)

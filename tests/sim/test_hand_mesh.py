@@ -19,12 +19,13 @@ from handctl.body.hand import (
     sample_angles,
 )
 from handctl.errors import ConfigError, ShapeError
-from handctl.geometry.camera import realsense_d435_depth
+from handctl.geometry.camera import CameraIntrinsics, realsense_d435_depth
 from handctl.sim.depth_render import DepthNoise, Scene, Surface, render_depth
 from handctl.sim.hand_mesh import MeshShape, load_hand_mesh, pose_hand_mesh
 from handctl.sim.hand_postures import GRASPS, HAND_POSES
 from handctl.sim.hand_scenes import (
     EMPTY_KINDS,
+    GIRTH_RANGE,
     SceneOptions,
     grasp_angles,
     library_angles,
@@ -80,7 +81,7 @@ def test_every_joint_lies_just_under_the_skin_seen_by_the_camera(seed: int) -> N
     shape = hand_shape_from_anthropometry(rng.uniform(0.16, 0.21), rng)
     angles = np.zeros(N_ANGLES)
     p = np.array([0.0, 0.08, 0.45])
-    verts = pose_hand_mesh(angles, shape, R_PALM, p, MeshShape(girth=rng.uniform(0.85, 1.2)))
+    verts = pose_hand_mesh(angles, shape, R_PALM, p, MeshShape(girth=rng.uniform(*GIRTH_RANGE)))
     depth = _render(verts).astype(float) * 1e-3
     joints = p + forward_kinematics(angles, shape) @ R_PALM.T
     # The wrist nodes sit on the wrist's sides, where the forearm (not the mesh) covers them.
@@ -90,6 +91,34 @@ def test_every_joint_lies_just_under_the_skin_seen_by_the_camera(seed: int) -> N
     gap = joints[inner, 2] - skin
     assert np.all(skin > 0), "a joint projects outside the rendered hand"
     assert np.all((gap > 0.001) & (gap < 0.03)), np.round(gap * 1e3, 1)
+
+
+def _pip_breadth_mm(hand_length_m: float, girth: float) -> float:
+    """Breadth of the rendered middle finger across its PIP joint, open hand palm on, mm."""
+    fine = CameraIntrinsics(1280, 960, 2000.0, 2000.0, 640.0, 480.0)  # 0.25 mm a pixel at 0.5 m
+    mesh = load_hand_mesh()
+    shape = hand_shape_from_anthropometry(hand_length_m)
+    p = np.array([0.0, 0.06, 0.5])
+    verts = pose_hand_mesh(np.zeros(N_ANGLES), shape, R_PALM, p, MeshShape(girth=girth), mesh)
+    scene = Scene(triangles=verts[mesh.faces], triangle_labels=np.ones(len(mesh.faces)))
+    depth = render_depth(scene, fine, np.random.default_rng(0), DepthNoise.off()).depth_mm
+    pip = p + forward_kinematics(np.zeros(N_ANGLES), shape)[JOINT_INDEX["middle_j1"]] @ R_PALM.T
+    u, v = np.round(fine.project(pip[None])[0]).astype(int)
+    row = depth[v] > 0
+    assert row[u], "the PIP joint projects outside the rendered finger"
+    left = u - np.argmin(row[u::-1])  # first background pixel to either side
+    right = u + np.argmin(row[u:])
+    return (right - left - 1) * 1e3 * pip[2] / fine.fx
+
+
+def test_scene_fingers_are_as_broad_as_real_ones() -> None:
+    # Hand anthropometry puts the middle finger's PIP breadth at about 18-21 mm (women to men):
+    # the training scenes' girths must draw fingers of that breadth, not thinner ones (the
+    # network trained on thin fingers read two real ones touching as one).
+    lo, hi = GIRTH_RANGE
+    typical = _pip_breadth_mm(0.19, 0.5 * (lo + hi))
+    assert 18.0 <= typical <= 21.5, typical
+    assert 14.0 <= _pip_breadth_mm(0.17, lo) < typical < _pip_breadth_mm(0.205, hi) <= 25.0
 
 
 def test_posed_mesh_keeps_the_subjects_bone_lengths() -> None:
