@@ -1,9 +1,9 @@
 """Speed of writing (and reading back) a 60 s full-rig session; prints JSON.
 
-Load (DESIGN.md §5 rates): 3 IMUs × 100 Hz, glove 60 Hz, depth 640×480 uint16 at 30 Hz with its
-camera info, and about 10 k truth messages (hand angles 60 Hz, joints and position 30 Hz, three
-true IMU orientations at ~16.7 Hz, a few phase texts). Depth frames look like a real sensor's:
-a slanted wall with depth-dependent noise, 5 % holes and a nearer hand-sized blob, so zstd sees
+Load (the simulated rig's rates): 3 IMUs × 100 Hz, glove 60 Hz, depth 640×480 uint16 at 30 Hz with
+its camera info, and about 10 k truth messages (hand angles 60 Hz, joints and position 30 Hz, three
+true IMU orientations at ~16.7 Hz, a few phase texts). Depth frames look like a real sensor's: a
+slanted wall with depth-dependent noise, 5 % holes and a nearer hand-sized blob, so zstd sees
 realistic entropy. Samples are built before timing; the timed part is what the recorder's writer
 thread does: encode, compress, write.
 

@@ -17,7 +17,7 @@ and the static trunk ``R_G_Bt`` from the rig. This module
 3. runs the linear Kalman filter of Eq. 10-11 and 16 over ``x = [l1..l6]``
    (:class:`SegmentFilter`, :func:`calibrate_segments`) and keeps its convergence history.
 
-Only sensor topics and non-truth metadata are used (the no-leak rule of DESIGN.md §2).
+Only sensor topics and non-truth metadata are used (the no-leak rule of docs/conventions.md §7).
 
 Observability (why a take needs head motion): the camera is rigid on the head, so the columns
 of ``H`` for l1 and l2 are constant in the camera frame, and the columns of l3 and l4 move only
@@ -73,7 +73,7 @@ ORIENTATION_SMOOTHING_S = 0.09
 GATE_CHI2_3DOF_999 = 16.266236196238129
 
 # Population ratios of the segments (fractions of standing height H plus offsets in metres), from
-# the anthropometric table data/ANTHROPOMETRY.md (Drillis and Contini via Winter): camera ~2.5 cm
+# the anthropometric tables of handctl.sim.subject (Drillis and Contini via Winter): camera ~2.5 cm
 # above the eyes and 1.5 cm in front of the forehead, neck joint midway between chin and
 # shoulder heights, shoulder joint centre 2 % H below the acromion and 15 % of the half
 # shoulder width medial of it. Population knowledge, not the subject's: a prior only.
@@ -177,8 +177,9 @@ class SegmentPrior:
 
 
 POPULATION_REL_STD = 0.05
-"""Relative spread of a segment about its height-proportional length: ``data/ANTHROPOMETRY.md``
-gives a person-to-person spread of "a few percent" on each ratio; 5 % is the loose end of that."""
+"""Relative spread of a segment about its height-proportional length: the anthropometric tables
+the simulated subjects are drawn from (:mod:`handctl.sim.subject`) give a person-to-person spread
+of "a few percent" on each ratio; 5 % is the loose end of that."""
 MIN_PRIOR_STD_M = 0.004
 
 

@@ -1,8 +1,8 @@
 """Evaluation: replay sessions, score estimates against the simulation truth, write reports.
 
 This is the one package (with the tests) that may read ground truth: ``/truth/*`` topics and the
-``truth`` metadata record (the no-leak rule, DESIGN.md §2). Everything it scores is produced from
-sensor topics alone.
+``truth`` metadata record (the no-leak rule, docs/conventions.md §7). Everything it scores is
+produced from sensor topics alone.
 
 Modules
 -------

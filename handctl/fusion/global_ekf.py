@@ -9,7 +9,7 @@ State (Eq. 17-18), nominal part::
   it "the rotation from G to the sensor frame"; its Eq. 21 (``q_t = (I + dt/2 Omega(omega))
   q_{t-1}`` with ``omega`` in the sensor frame) is ``q_t = q_{t-1} ⊗ (1, omega dt / 2)``, which
   is the kinematics of the sensor-to-global rotation. handctl's name for that is ``R_G_S``
-  (maps sensor coordinates to G, DESIGN.md §4), and that is what ``q`` holds here;
+  (maps sensor coordinates to G, docs/conventions.md §3), and that is what ``q`` holds here;
 * ``omega`` (3,), rad/s: angular velocity in the sensor frame; ``b`` (3,), rad/s: gyro bias.
 
 Beyond the paper, a **heading bias** ``h`` (rad) per IMU: the IMU's fused orientation output is
@@ -140,7 +140,7 @@ def _rotation_field(value: ArrayLike, name: str) -> FloatArray:
 class BodyCalibration:
     """What the EKF's skeleton (Eq. 20) needs to know about the subject and the rig.
 
-    Rotation names follow DESIGN.md §4: ``R_a_b`` maps frame-b coordinates to frame a.
+    Rotation names follow docs/conventions.md §3: ``R_a_b`` maps frame-b coordinates to frame a.
 
     Attributes
     ----------

@@ -3,7 +3,7 @@
 Topics are free strings chosen by the recorder; these are the ones the simulated and real rigs
 use, so that calibration, training and evaluation find their streams. Everything under
 ``/truth/`` exists only in simulated sessions and may be read only by evaluation and tests
-(the no-leak rule, DESIGN.md §2).
+(the no-leak rule, docs/conventions.md §7).
 """
 
 from __future__ import annotations

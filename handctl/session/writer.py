@@ -1,4 +1,4 @@
-"""Write one take as an MCAP session file (DESIGN.md §5).
+"""Write one take as an MCAP session file (docs/conventions.md §7).
 
 The writer picks the ROS 2 message type from each sample's class, registers one schema per type
 and one channel per topic on first use, and encodes messages as CDR. Chunks are zstd-compressed
@@ -9,8 +9,8 @@ enforces the age limit even when no data arrives, so a killed recorder loses at 
 ``flush_interval_s`` of data, and ``handctl recover`` restores the rest.
 
 Each image topic (:data:`OWN_CHUNK_TYPES`: depth, colour) is written in chunks of its own, and every
-other topic shares a second series of chunks (DESIGN.md §5 fixes the chunks' size and age, not how
-topics share them). A reader that wants only the small streams (IMUs, glove, ``/fusion/*``:
+other topic shares a second series of chunks (docs/conventions.md §7 fixes the chunks' size and age,
+not how topics share them). A reader that wants only the small streams (IMUs, glove, ``/fusion/*``:
 calibration, export) then finds in the chunk indexes which chunks hold them and decompresses only
 those: for a 60 s fused take about 19 MB instead of 1.1 GB. The writer keeps one open batch per
 series (the container writer has one open chunk), closes a series' batch into a chunk when it is

@@ -15,8 +15,8 @@ without clipping.
 
 The scenario scripts that build motions live in :mod:`handctl.sim.scenarios`.
 
-Frames and names follow DESIGN.md §4: ``R_a_b`` maps frame-b coordinates to frame a; G is the
-global frame (x east, y north, z up, origin on the floor below the neck joint C).
+Frames and names follow docs/conventions.md §3 and §5: ``R_a_b`` maps frame-b coordinates to frame
+a; G is the global frame (x east, y north, z up, origin on the floor below the neck joint C).
 """
 
 from __future__ import annotations
@@ -521,7 +521,7 @@ class BoardState:
 
 @dataclass(frozen=True)
 class MotionState:
-    """True state of the simulated subject and scene at T times (DESIGN.md §4 conventions).
+    """True state of the simulated subject and scene at T times (docs/conventions.md).
 
     Attributes
     ----------

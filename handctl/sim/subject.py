@@ -1,10 +1,13 @@
 """Simulated subjects: body and hand geometry, sensor mounting and glove fit, from a name.
 
 A subject is drawn deterministically from its name (the seed is a SHA-256 digest, so it is the
-same on every machine and Python run) from the anthropometric ratios of
-``data/ANTHROPOMETRY.md``, with a few per cent of person-to-person spread on each.
+same on every machine and Python run) from anthropometric ratios as biomechanics texts tabulate
+them (body segments as fractions of standing height: Drillis and Contini, as tabulated by Winter,
+*Biomechanics and Motor Control of Human Movement*; phalanges as fractions of hand length:
+Buchholz et al. 1992), with a few per cent of person-to-person spread on each.
 
-Skeleton segments (DESIGN.md §4, paper Fig. 7) from the table's heights, H = standing height:
+Skeleton segments (docs/conventions.md §6, paper Fig. 7) from the table's heights, H = standing
+height:
 
 * camera height = eye height 0.936 H + 0.025 m (the camera sits on the forehead, above the eyes);
 * neck joint C, the head's pivot, midway between chin (0.870 H) and shoulder (0.818 H) heights:
@@ -51,7 +54,7 @@ from handctl.geometry import (
 )
 from handctl.sim.glove_model import GloveFit, draw_glove_fit
 
-# Body ratios (fractions of standing height H), data/ANTHROPOMETRY.md.
+# Body ratios (fractions of standing height H; Drillis and Contini, as tabulated by Winter).
 UPPER_ARM_RATIO = 0.186
 FOREARM_RATIO = 0.146
 HAND_LENGTH_RATIO = 0.108
@@ -121,7 +124,7 @@ class Subject:
     """One simulated person wearing the rig. Build with :meth:`from_name`.
 
     Only :meth:`to_input_dict` is what a real user would know; everything else is ground truth
-    for the simulator and for evaluation (DESIGN.md §2, the no-leak rule).
+    for the simulator and for evaluation (docs/conventions.md §7, the no-leak rule).
 
     Attributes
     ----------
