@@ -23,9 +23,10 @@ Per stream, in capture order:
 * **Depth frame**: the depth-to-pose network (:class:`~handctl.perception.estimator.
   DepthPoseEstimator`) runs on frames in batches of ``depth_batch`` (1 for live use: each frame
   as it comes); a frame holds the queue until its batch ran, so batching changes when results
-  come out, never what they are. With batches of more than one frame (replay) the network runs
-  in a helper thread while the engine goes on with the other streams (torch and most of numpy
-  release the GIL, so a second core does the network's work): the queue is drained afterwards
+  come out, never what they are. With batches of more than one frame (replay), or single frames
+  with ``depth_thread`` (live), the network runs in a helper thread while the engine goes on
+  with the other streams (torch and most of numpy release the GIL, so a second core does the
+  network's work): the queue is drained afterwards
   exactly as it would have been had the batch run at once (same horizons, same order), so the
   estimates are the same, only returned by a later :meth:`FusionEngine.push`. The glove
   model's batches go the same way. When a hand is found and the hand is not ambiguous, the mean of
@@ -170,8 +171,14 @@ class FusionParams:
         How long past its capture time a sample waits for earlier captures of slower streams,
         s; must exceed the largest latency difference plus its jitter (camera 25 ms ± 3 ms).
     depth_batch : int
-        Depth frames per network call; 1 for live use (in the caller's thread), more for a
-        replay (the calls then run in the engine's helper thread).
+        Depth frames per network call; 1 for live use, more for a replay (the calls then run
+        in the engine's helper thread).
+    depth_thread : bool
+        Run single-frame network calls (``depth_batch`` 1) in the helper thread too, as the
+        live tracker does: the caller's thread goes on with the IMUs and the glove while the
+        network runs on another core, and the frame's estimates come out of a later
+        :meth:`FusionEngine.push` (the same estimates; :attr:`FusionEngine.depth_in_flight`
+        says whether a frame is still being estimated). False: in the caller's thread.
     glove_batch : int
         Glove readings per glove-model call; 1 for live use, more for a replay (likewise).
     imu_group_s : float
@@ -189,6 +196,7 @@ class FusionParams:
     latencies: StreamLatencies = field(default_factory=StreamLatencies)
     reorder_window_s: float = 0.05
     depth_batch: int = 16
+    depth_thread: bool = False
     glove_batch: int = 32
     imu_group_s: float = 0.005
     glove_max_gap_s: float = 0.05
@@ -395,6 +403,7 @@ class FusionEngine:
         # Batches handed to the helper thread, oldest first, with what takes their result.
         self._inflight: deque[tuple[Future[Any], Callable[[Any], None]]] = deque()
         self._pool: ThreadPoolExecutor | None = None
+        self._depth_future: Future[Any] | None = None  # the newest depth batch's
 
     # -- read-only views ---------------------------------------------------------------------
     @property
@@ -406,6 +415,13 @@ class FusionEngine:
     def ekf(self) -> GlobalEkf | None:
         """The global filter (None until every IMU has reported)."""
         return self._ekf
+
+    @property
+    def depth_in_flight(self) -> bool:
+        """Whether a depth frame handed to the engine is still being estimated: its batch
+        runs in the helper thread, or waits for its camera_info or to fill."""
+        running = self._depth_future is not None and not self._depth_future.done()
+        return bool(self._pending_depth) or running
 
     @property
     def counts(self) -> dict[str, int]:
@@ -577,22 +593,25 @@ class FusionEngine:
             f.depth_mm = None  # the batch holds the images now
         self._pending_depth = []
         self._depth_due_ns = None
-        if self._setup.params.depth_batch == 1:
-            # Live use: each frame's pose at once, no hand-off to a thread.
+        params = self._setup.params
+        if params.depth_batch == 1 and not params.depth_thread:
+            # Each frame's pose at once, in the caller's thread.
             self._assign(frames, _estimate(self._setup.depth_estimator, images, self._intrinsics))
             return
         est, intr = self._setup.depth_estimator, self._intrinsics
-        self._submit(
+        self._depth_future = self._submit(
             lambda: _estimate(est, images, intr), lambda poses: self._assign(frames, poses)
         )
 
-    def _submit(self, work: Callable[[], Any], take: Callable[[Any], None]) -> None:
+    def _submit(self, work: Callable[[], Any], take: Callable[[Any], None]) -> Future[Any]:
         """Run ``work`` in the helper thread; ``take`` its result when it is resolved."""
         if self._pool is None:
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="handctl-fusion")
-        self._inflight.append((self._pool.submit(work), take))
+        future = self._pool.submit(work)
+        self._inflight.append((future, take))
         if len(self._inflight) > _MAX_INFLIGHT:
             self._resolve(wait=False, keep=_MAX_INFLIGHT)
+        return future
 
     def _resolve(self, *, wait: bool, keep: int = 0) -> None:
         """Hand the results of finished batches on, in submission order; with ``wait`` (or

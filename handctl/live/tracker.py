@@ -10,9 +10,13 @@ output file -- and feeds :class:`~handctl.fusion.engine.FusionEngine` in a threa
   waiting. A full queue drops the batch and counts it (``dropped``): fusion fell behind.
 * The fusion thread pushes each sample into the engine (``depth_batch`` and ``glove_batch`` 1:
   no batching delay) and publishes inputs and estimates (:class:`Publisher`, e.g.
-  :class:`~handctl.live.server.LiveServer`). The depth network is the one heavy step; when a
-  newer depth frame is already waiting, or a frame is older than ``max_depth_lag_s``, the frame
-  is skipped (``depth_skipped``) so that the glove and IMU streams stay live.
+  :class:`~handctl.live.server.LiveServer`). The depth network is the one heavy step: it runs
+  in the engine's helper thread (``depth_thread``), on another core, while the fusion thread
+  goes on taking readings; the frame's estimates, and those of the readings after it (every
+  stream is still fused in capture order), come out as soon as its pose is in: the same
+  estimates as when the network runs in the fusion thread. When a newer depth frame is already
+  waiting, a frame is older than ``max_depth_lag_s``, or the network is still on the frame
+  before, the frame is skipped (``depth_skipped``) so that the glove and IMU streams stay live.
 * Bounded latency: the fusion thread takes every waiting reading at once; one older than the
   latency budget ``max_lag_s`` is dropped as stale (counted per topic, ``stale_dropped``) --
   unless it already arrived that late and is the newest of its stream in hand (a late device is
@@ -659,6 +663,7 @@ class LiveTracker:
                 params=FusionParams(
                     reorder_window_s=self.options.reorder_window_s,
                     depth_batch=1,
+                    depth_thread=True,
                     glove_batch=1,
                     local=local_params_for(self.options.merge),
                 ),
@@ -769,7 +774,9 @@ class LiveTracker:
         """Whether to leave ``reading`` out to stay live (counted): older than the budget (but
         the newest reading of a stream that reached the tracker already that late: dropping it
         would silence a late device, not make the output fresher), or a depth frame with a newer
-        one waiting or older than ``max_depth_lag_s``."""
+        one waiting, older than ``max_depth_lag_s``, or coming while the network still works on
+        the one before (it runs beside the fusion thread; waiting for it would hold every stream
+        back)."""
         now = self._clock.now_ns()
         age = now - reading.log_time_ns
         budget = self.options.max_lag_s * _NS
@@ -779,7 +786,10 @@ class LiveTracker:
         if age > budget and not (newest and arrived_ns - reading.log_time_ns > budget):
             self._stale[reading.topic] = self._stale.get(reading.topic, 0) + 1
             return True
-        if depth and (self._depth_in > self._depth_out or age > self.options.max_depth_lag_s * _NS):
+        busy = depth and self._feed is not None and self._feed.engine.depth_in_flight
+        if depth and (
+            busy or self._depth_in > self._depth_out or age > self.options.max_depth_lag_s * _NS
+        ):
             self._depth_skipped += 1
             return True
         wait = now - arrived_ns

@@ -82,8 +82,17 @@ def take(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return path
 
 
-def _replay(take: Path, estimator: Any, glove: Any, depth_batch: int, glove_batch: int) -> Any:
-    params = FusionParams(depth_batch=depth_batch, glove_batch=glove_batch)
+def _replay(
+    take: Path,
+    estimator: Any,
+    glove: Any,
+    depth_batch: int,
+    glove_batch: int,
+    depth_thread: bool = False,
+) -> Any:
+    params = FusionParams(
+        depth_batch=depth_batch, glove_batch=glove_batch, depth_thread=depth_thread
+    )
     setup, _ = build_setup(take, None, depth_estimator=estimator, glove_model=glove, params=params)
     return replay_fusion(take, setup)
 
@@ -110,6 +119,43 @@ def test_estimates_do_not_depend_on_how_fast_the_helper_thread_is(take: Path) ->
     # The live path (everything in the caller's thread) runs too.
     live = _replay(take, NearestBlob(), SlowLinearGlove(), 1, 1)
     assert len(live.estimates) == len(fast.estimates)
+    # The live tracker's path: each frame's network call in the helper thread, slower than the
+    # frame interval here: the same estimates as every call at once.
+    threaded = _replay(take, NearestBlob(delay_s=0.04), SlowLinearGlove(), 1, 1, True)
+    np.testing.assert_array_equal(_table(threaded), _table(live))
+
+
+def test_depth_in_flight_while_a_frame_is_estimated(take: Path) -> None:
+    from handctl.fusion.engine import FusionEngine
+    from handctl.session.reader import SessionReader
+    from handctl.session.topics import DEPTH_IMAGE, DEPTH_INFO
+
+    params = FusionParams(depth_batch=1, glove_batch=1, depth_thread=True)
+    estimator = NearestBlob(delay_s=0.5)
+    setup, _ = build_setup(
+        take, None, depth_estimator=estimator, glove_model=SlowLinearGlove(), params=params
+    )
+    engine = FusionEngine(setup)
+    before = []
+    with SessionReader(take) as reader:
+        samples = reader.samples()
+        for sample in samples:
+            engine.push(sample.topic, sample.value, sample.log_time_ns)
+            if sample.topic == DEPTH_IMAGE:
+                break
+            before.append(engine.depth_in_flight)
+        assert before and not any(before)  # nothing handed to the network yet
+        assert engine.depth_in_flight  # the frame waits for its camera_info
+        for sample in samples:
+            engine.push(sample.topic, sample.value, sample.log_time_ns)
+            if sample.topic == DEPTH_INFO:
+                break
+    # The frame's call sleeps 0.5 s in the helper thread: the engine says so meanwhile, and
+    # its caller goes on.
+    assert engine.depth_in_flight
+    time.sleep(0.8)
+    assert not engine.depth_in_flight and estimator.calls == 1
+    engine.flush()
 
 
 def test_a_failing_network_fails_the_replay(take: Path) -> None:

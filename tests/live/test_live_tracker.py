@@ -270,3 +270,42 @@ def test_when_fusion_cannot_keep_up_it_sheds_stale_readings_and_stays_live(
     assert set(collector.health[-1]["devices"]) >= {"glove", "imu_head", "depth_camera"}
     assert collector.status[-1]["stale_dropped"] > 0
     assert report.as_dict()["stale_dropped_total"] == stale
+
+
+class _SlowNetwork:
+    """The shipped depth estimator, ``delay_s`` slower a call, noting the thread it runs in."""
+
+    def __init__(self, delay_s: float) -> None:
+        from handctl.perception.estimator import DepthPoseEstimator
+
+        self.inner = DepthPoseEstimator.load(None)
+        self.delay_s = delay_s
+        self.threads: set[str] = set()
+
+    def estimate_batch(self, frames: Any, intrinsics: Any) -> Any:
+        self.threads.add(threading.current_thread().name)
+        time.sleep(self.delay_s)
+        return self.inner.estimate_batch(frames, intrinsics)
+
+
+def test_the_network_runs_beside_the_fusion_thread_and_skips_frames_while_busy() -> None:
+    # A network three frame intervals slow: it runs in the engine's helper thread, frames that
+    # come while it works are skipped, and the glove and IMU streams stay live meanwhile.
+    duration = 4.0
+    rig = load_rig(None, [f"recorder.duration_s={duration}", "sim.scenario='free'"])
+    network = _SlowNetwork(0.1)
+    options = TrackerOptions(keep_estimates=True)
+    report = LiveTracker(rig, None, depth_estimator=network, options=options).run()
+    recorded = report.recording.messages if report.recording is not None else {}
+    stale = sum(report.stale_dropped.values())
+    if not network.threads or stale > 0.2 * sum(recorded.values()):
+        pytest.skip(
+            f"fusion could not keep up on this machine ({stale} readings stale, "
+            f"{len(network.threads)} network threads used): the busy-network path is not reached"
+        )
+    assert all(n.startswith("handctl-fusion") for n in network.threads), network.threads
+    assert report.estimates["camera"] > 0
+    assert report.depth_skipped > 0  # frames that came while the network was busy
+    # Readings after a frame wait for its pose (capture order), about 0.1 s, not more.
+    assert report.latency.median_s < 0.05 + 0.1 + 0.15
+    assert report.estimates["glove"] > 0.5 * report.inputs[GLOVE_RAW]
