@@ -26,9 +26,9 @@ Per stream, in capture order:
   come out, never what they are. With batches of more than one frame (replay), or single frames
   with ``depth_thread`` (live), the network runs in a helper thread while the engine goes on
   with the other streams (torch and most of numpy release the GIL, so a second core does the
-  network's work): the queue is drained afterwards
-  exactly as it would have been had the batch run at once (same horizons, same order), so the
-  estimates are the same, only returned by a later :meth:`FusionEngine.push`. The glove
+  network's work): the queue is drained afterwards exactly as it would have been had the batch
+  run at once (same horizons, same order), so the estimates are the same, only returned by a
+  later :meth:`FusionEngine.push`. The glove
   model's batches go the same way. When a hand is found and the hand is not ambiguous, the mean of
   the two depth wrist nodes is the EKF's camera measurement (Eq. 25) at the frame's capture time,
   with ``alpha`` the smaller of the two wrist nodes' confidences. Local fusion of the frame
