@@ -11,6 +11,10 @@ joints); exits with a message when it is absent. Prints one JSON object per case
   network + confidence time per frame on one core (median of ``--repeats``);
 - ``nyu_frame_1_palm_crop``: the same with the crop centred on the labelled palm (a caller's
   hint), which separates the crop's share of the error from the network's;
+- ``nyu_frame_1_jittered``: the estimate from 27 crops centred up to 15 mm off the located
+  centre (a 3 x 3 x 3 grid, steps of 15 mm): the mean, spread and worst of the mean error and
+  the share of crops with the finger order right. One real frame is one sample: a network whose
+  answer turns over when its window moves by a finger's width is not yet right on it;
 - ``no_hand_torso``: the crop centred on the subject's chest (pixel (380, 400), about 0.98 m,
   more than 15 cm from every labelled joint): how many joints come out confident (α ≥ 0.4;
   should be none) and whether the hand is judged ambiguous (it should be).
@@ -30,6 +34,7 @@ Run: ``python benchmarks/bench_real_depth.py [--model PT] [--repeats N] [--estim
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import sys
 import time
@@ -40,7 +45,7 @@ import numpy as np
 
 from handctl.body.hand import FINGERS, JOINT_INDEX, JOINT_NAMES
 from handctl.evaluation.depth_dataset import CONFIDENT_ALPHA, surface_checks, surface_summary
-from handctl.perception.estimator import DepthPose
+from handctl.perception.estimator import DepthPose, DepthPoseEstimator
 
 NYU_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "nyu"
 TORSO_PX = (380, 400)
@@ -130,8 +135,6 @@ def main(argv: list[str] | None = None) -> int:
         return _mediapipe(frame, args.repeats)
     import torch
 
-    from handctl.perception.estimator import DepthPoseEstimator
-
     torch.set_num_threads(1)
     estimator = DepthPoseEstimator.load(args.model, hand=args.hand)
     intr = frame.intrinsics
@@ -148,7 +151,37 @@ def main(argv: list[str] | None = None) -> int:
             return estimator.estimate(frame.depth_mm, intr, hint)
 
         print(json.dumps(case(name, estimate, frame, args.repeats, name != "no_hand_torso")))
+    print(json.dumps(jittered(estimator, frame)))
     return 0
+
+
+#: Offsets of the jittered crops along each camera axis, m.
+JITTER_M = (-0.015, 0.0, 0.015)
+
+
+def jittered(estimator: DepthPoseEstimator, frame) -> dict:
+    """The NYU figures over crops centred on a grid of :data:`JITTER_M` around the located one."""
+    from handctl.perception.crop import locate_hand
+
+    centre = locate_hand(frame.depth_mm, frame.intrinsics, None)
+    lab = frame.labelled
+    errors, right = [], []
+    for offset in itertools.product(JITTER_M, repeat=3):
+        pose = estimator.estimate(frame.depth_mm, frame.intrinsics, centre + np.array(offset))
+        errors.append(1000.0 * np.linalg.norm(pose.joints_Sc - frame.joints_Sc, axis=1)[lab].mean())
+        order = finger_order(pose.joints_Sc, frame.joints_Sc)
+        right.append(all(v == list(range(5)) for v in order.values()))
+    e = np.array(errors)
+    return {
+        "case": "nyu_frame_1_jittered",
+        "crops": len(e),
+        "offset_step_mm": 1000.0 * JITTER_M[-1],
+        "mean_error_mm": float(e.mean()),
+        "std_error_mm": float(e.std()),
+        "worst_error_mm": float(e.max()),
+        "best_error_mm": float(e.min()),
+        "finger_order_right_share": float(np.mean(right)),
+    }
 
 
 def _mediapipe(frame, repeats: int) -> int:
