@@ -40,7 +40,7 @@ from handctl.config.fields import doc_field
 from handctl.errors import ConfigError, HandctlError
 from handctl.parallel.engine import Engine, make_engine
 from handctl.perception.crop import HandCrop
-from handctl.sim.depth_render import CAMERA_NOISE_PRESETS
+from handctl.sim.depth_render import CAMERA_NOISE_PRESETS, DepthNoise, DepthRender
 from handctl.sim.hand_scenes import VIEWS
 
 #: Scenarios whose motions provide poses and viewpoints.
@@ -315,7 +315,10 @@ def _render_scenes(
     )
     for _ in range(n_mesh):
         drawn = sample_hand_scene(rng, shape, options)
-        frame = render_depth(drawn.scene, intr, rng, noises[int(rng.integers(len(noises)))])
+        noise = _camera_for(drawn.joints_Sc, noises, rng)
+        frame = render_depth(drawn.scene, intr, rng, noise)
+        if not _sensed(frame):
+            continue
         visible, view = joint_visibility(drawn.joints_Sc, frame.depth_mm, frame.labels, intr)
         jitter = rng.uniform(-config.jitter_m, config.jitter_m, 3)
         crop, image = training_crop(
@@ -343,6 +346,36 @@ def _render_scenes(
         collect.add(crop, image, far, np.zeros(N_JOINTS), nothing, int(ViewState.OUT_OF_VIEW))
 
 
+#: A rendered hand whose labelled pixels hold a valid depth at fewer than this share is no
+#: training sample: the sensor did not see it (:func:`_sensed`).
+MIN_SENSED_SHARE = 0.5
+
+
+def _camera_for(
+    joints_Sc: np.ndarray, noises: list[DepthNoise], rng: np.random.Generator
+) -> DepthNoise:
+    """A camera noise model drawn among those whose depth range holds the whole hand.
+
+    A Kinect v1 reads nothing nearer than 0.45 m: a head-mounted view of a hand at 0.3 m through
+    it would be a blank frame with a hand in its labels, which teaches the network to draw a
+    confident hand where the camera saw none. No real sensor gives that pair, so a scene is
+    seen only through the cameras that can see it (all of them when none can).
+    """
+    near, far = float(joints_Sc[:, 2].min()), float(joints_Sc[:, 2].max())
+    fits = [n for n in noises if n.min_range_m + 0.02 < near and far < n.max_range_m]
+    pool = fits or noises
+    return pool[int(rng.integers(len(pool)))]
+
+
+def _sensed(frame: DepthRender) -> bool:
+    """Whether the camera saw the rendered hand: most of its pixels hold a valid depth."""
+    from handctl.sim.depth_render import Surface
+
+    hand = frame.labels == Surface.HAND
+    n = int(hand.sum())
+    return n > 0 and int((hand & (frame.depth_mm > 0)).sum()) >= MIN_SENSED_SHARE * n
+
+
 def _chunk_takes(config: DataConfig, index: int) -> range:
     first = index * config.takes_per_chunk
     return range(first, min(first + config.takes_per_chunk, config.n_takes))
@@ -366,10 +399,11 @@ def _scene_tag(config: DataConfig) -> str:
         return ""
     noise = zlib.crc32(config.noise_models.encode()) & 0xFFFF
     # _wN: the scene renderer's version, bumped when the same options render other frames (2:
-    # training_crop's windows; 3: broader fingers, the Kinect's edge spread).
+    # training_crop's windows; 3: broader fingers, the Kinect's edge spread; 4: each scene seen
+    # through a camera whose range holds the hand, unseen hands left out).
     return (
         f"_m{config.mesh_fraction:g}{config.mesh_view[0]}_q{config.negative_fraction:g}"
-        f"_c{noise:04x}_w3"
+        f"_c{noise:04x}_w4"
         + (f"_p{config.mesh_posture_prob:g}" if config.mesh_posture_prob else "")
         + (f"_o{config.mesh_open_prob:g}" if config.mesh_open_prob else "")
         + (f"_l{config.mesh_left_fraction:g}" if config.mesh_left_fraction != 0.2 else "")

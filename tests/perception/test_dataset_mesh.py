@@ -99,7 +99,8 @@ def test_right_hands_only_is_its_own_cache(tmp_path: Path) -> None:
     assert a is not None and b is not None
     # The take's own frames come first and are the same; the first mesh frame is the same draw
     # with x -> -x (later ones differ: the renders' noise draws depend on what they show).
-    same = np.all(a.joints_Sc == b.joints_Sc, axis=(1, 2))
+    n = min(len(a), len(b))  # a frame the camera did not see is left out of one of them
+    same = np.all(a.joints_Sc[:n] == b.joints_Sc[:n], axis=(1, 2))
     first = int(np.argmin(same))
     assert same[:first].all() and not same[first]
     np.testing.assert_allclose(a.joints_Sc[first, :, 0], -b.joints_Sc[first, :, 0], atol=1e-6)
@@ -107,6 +108,41 @@ def test_right_hands_only_is_its_own_cache(tmp_path: Path) -> None:
     build_dataset(right, tmp_path, input_size=32)
     (name,) = [p.name for p in tmp_path.glob("*.npz")]
     assert "_l0_" in name
+
+
+def test_every_hand_sample_shows_the_hand_it_is_labelled_with() -> None:
+    # Head-mounted views (hands 0.22-0.6 m away) through a D435 and a Kinect v1, which reads
+    # nothing nearer than 0.45 m: no sample may pair an empty crop with a hand in its labels
+    # (the network would learn to draw a confident hand where the camera saw none).
+    cfg = DataConfig(
+        **{
+            **MESH.__dict__,
+            "frames_per_take": 30,
+            "mesh_fraction": 1.0,
+            "negative_fraction": 0.0,
+            "mesh_view": "egocentric",
+            "noise_models": "d435,kinect_v1",
+        }
+    )
+    out = render_take(cfg, 0, 32)
+    assert out is not None and len(out) >= 20
+    seen = (out.crops.astype(np.float32) < 0.99).mean(axis=(1, 2))
+    assert np.all(seen > 0.02), np.sort(seen)[:5]
+
+
+def test_a_scene_is_seen_through_a_camera_whose_range_holds_the_hand() -> None:
+    from handctl.perception.dataset import _camera_for
+    from handctl.sim.depth_render import DepthNoise
+
+    noises = [DepthNoise.preset(n) for n in ("d435", "kinect_v1", "sr300")]
+    rng = np.random.default_rng(0)
+    near, far = np.full((23, 3), 0.3), np.full((23, 3), 2.0)
+    assert all(_camera_for(near, noises, rng).min_range_m < 0.3 for _ in range(50))
+    assert all(_camera_for(far, noises, rng).max_range_m > 2.0 for _ in range(50))
+    picks = {_camera_for(np.full((23, 3), 0.7), noises, rng).field_seed for _ in range(200)}
+    assert len(picks) == 3  # at arm's length every camera sees the hand
+    # No camera sees it: any of them (the frame is then left out if it shows nothing).
+    assert _camera_for(np.full((23, 3), 20.0), noises, rng) in noises
 
 
 @pytest.mark.parametrize(
