@@ -306,7 +306,9 @@ class Recorder:
                     write(batch)
                 recorded_s = (last_log_ns - clock.start_ns) * 1e-9
                 now = time.monotonic()
-                if realtime and now >= next_watch:
+                # Once the take is stopping the devices fall silent as they should: a device
+                # that delivered to the end is not stalled while the recorder waits for another.
+                if realtime and now >= next_watch and not self._stop.is_set():
                     self._watch_for_stalls(clock)
                     next_watch = now + 0.25
                 if self._progress is not None and now >= next_progress:
