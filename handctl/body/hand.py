@@ -192,8 +192,8 @@ R_H_T0: FloatArray = (
 R_H_T0.setflags(write=False)
 
 # Anthropometric table (Buchholz et al. 1992): bone lengths as fractions of hand length HL
-# (wrist crease to middle fingertip). The thumb has no middle
-# phalanx; its chain is metacarpal (CMC->MCP), proximal (MCP->IP), distal (IP->tip).
+# (wrist crease to middle fingertip). The thumb has no middle phalanx; its chain is metacarpal
+# (CMC->MCP), proximal (MCP->IP), distal (IP->tip).
 HAND_BONE_RATIOS: dict[str, dict[str, float]] = {
     "thumb": {"metacarpal": 0.251, "proximal": 0.196, "distal": 0.158},
     "index": {"metacarpal": 0.374, "proximal": 0.265, "middle": 0.143, "distal": 0.097},

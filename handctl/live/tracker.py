@@ -786,9 +786,10 @@ class LiveTracker:
         if age > budget and not (newest and arrived_ns - reading.log_time_ns > budget):
             self._stale[reading.topic] = self._stale.get(reading.topic, 0) + 1
             return True
-        busy = depth and self._feed is not None and self._feed.engine.depth_in_flight
         if depth and (
-            busy or self._depth_in > self._depth_out or age > self.options.max_depth_lag_s * _NS
+            self._depth_in > self._depth_out
+            or age > self.options.max_depth_lag_s * _NS
+            or (self._feed is not None and self._feed.engine.depth_in_flight)
         ):
             self._depth_skipped += 1
             return True

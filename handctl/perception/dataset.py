@@ -40,7 +40,13 @@ from handctl.config.fields import doc_field
 from handctl.errors import ConfigError, HandctlError
 from handctl.parallel.engine import Engine, make_engine
 from handctl.perception.crop import HandCrop
-from handctl.sim.depth_render import CAMERA_NOISE_PRESETS, DepthNoise, DepthRender
+from handctl.sim.depth_render import (
+    CAMERA_NOISE_PRESETS,
+    DepthNoise,
+    DepthRender,
+    Surface,
+    render_depth,
+)
 from handctl.sim.hand_scenes import VIEWS
 
 #: Scenarios whose motions provide poses and viewpoints.
@@ -185,8 +191,6 @@ def heat_weights(
     itself (still placed by the hand's shape), 0 for joints behind an occluder or outside
     the image (nothing in the frame says where they are).
     """
-    from handctl.sim.depth_render import Surface
-
     h, w = labels.shape
     uv = intrinsics.project(joints_Sc)  # type: ignore[attr-defined]
     inside = intrinsics.in_view(joints_Sc) & (joints_Sc[:, 2] > 0.05)  # type: ignore[attr-defined]
@@ -254,7 +258,6 @@ def render_take(config: DataConfig, take: int, input_size: int) -> Samples | Non
     from handctl.body.hand import sample_angles
     from handctl.config.rig import SimConfig
     from handctl.perception.crop import crop_hand
-    from handctl.sim.depth_render import render_depth
     from handctl.sim.world import SimWorld, joint_visibility
 
     name = take_subject(config, take)
@@ -296,7 +299,6 @@ def _render_scenes(
     from handctl.geometry.camera import realsense_d435_depth
     from handctl.perception.crop import crop_at, crop_hand, training_crop
     from handctl.session.samples import ViewState
-    from handctl.sim.depth_render import DepthNoise, render_depth
     from handctl.sim.hand_scenes import SceneOptions, sample_empty_scene, sample_hand_scene
     from handctl.sim.subject import Subject
     from handctl.sim.world import joint_visibility
@@ -369,8 +371,6 @@ def _camera_for(
 
 def _sensed(frame: DepthRender) -> bool:
     """Whether the camera saw the rendered hand: most of its pixels hold a valid depth."""
-    from handctl.sim.depth_render import Surface
-
     hand = frame.labels == Surface.HAND
     n = int(hand.sum())
     return n > 0 and int((hand & (frame.depth_mm > 0)).sum()) >= MIN_SENSED_SHARE * n
