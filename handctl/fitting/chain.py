@@ -24,27 +24,49 @@ class Step:
     command: str
 
 
+# (run, options, the run it starts from, whether it reuses that run's renders). v9 renders anew:
+# skinned-mesh frames of every view, hand-free frames and the camera noise models
+# (docs/real_depth.md, "Training trials towards real frames").
 _DEPTH_RUNS = (
-    ("default", "--epochs 5 --set workers=2 --set threads=1", None),
+    ("default", "--epochs 5 --set workers=2 --set threads=1", None, False),
     (
         "v2",
         "--epochs 5 --set workers=2 --set threads=1 --set lr=1e-3 --set data.n_takes=384",
         "default",
+        True,
     ),
-    ("v3", "--epochs 4 --set workers=2 --set threads=1 --set lr=5e-4 --set data.n_takes=480", "v2"),
+    (
+        "v3",
+        "--epochs 4 --set workers=2 --set threads=1 --set lr=5e-4 --set data.n_takes=480",
+        "v2",
+        True,
+    ),
     (
         "v4",
         "--epochs 6 --set workers=2 --set threads=2 --set lr=3e-4 --set data.n_takes=480 "
         "--set loss_joint=0.1 --set loss_bone=0.2",
         "v3",
+        True,
     ),
     (
         "v5",
         "--epochs 3 --set workers=2 --set threads=2 --set lr=2e-4 --set data.n_takes=480 "
         "--set loss_joint=0.1 --set loss_bone=0.2 --set loss_heat2d=5.0",
         "v4",
+        True,
+    ),
+    (
+        "v9",
+        "--epochs 4 --set workers=2 --set threads=2 --set lr=5e-4 --set data.n_takes=480 "
+        "--set data.mesh_fraction=0.5 --set data.negative_fraction=0.1 "
+        "--set data.mesh_posture_prob=0.4 --set data.mesh_open_prob=0.5 "
+        "--set data.mesh_left_fraction=0 --set loss_joint=0.1 --set loss_bone=0.2 "
+        "--set loss_heat2d=5.0",
+        "v5",
+        False,
     ),
 )
+SHIPPED_DEPTH_RUN = _DEPTH_RUNS[-1][0]
 
 
 def _commit(what: str) -> Step:
@@ -66,9 +88,9 @@ def rebuild_steps(users: str, data: Path) -> list[Step]:
         The data step's folder.
     """
     steps: list[Step] = []
-    for name, options, init in _DEPTH_RUNS:
+    for name, options, init, reuse in _DEPTH_RUNS:
         run = f"runs/depth/{name}"
-        if init is not None:
+        if reuse:
             steps.append(
                 Step(
                     f"depth {name}: reuse the cached renders of {init}",
@@ -85,13 +107,13 @@ def rebuild_steps(users: str, data: Path) -> list[Step]:
     steps += [
         Step(
             "ship the depth weights (with their sidecar and manifest)",
-            "handctl fit ship runs/depth/v5/model.pt --kind depth_weights",
+            f"handctl fit ship runs/depth/{SHIPPED_DEPTH_RUN}/model.pt --kind depth_weights",
         ),
         _commit("depth weights"),
         Step(
             "reference glove data of 250 simulated users (base-model data only)",
             "handctl train glove-data --reference-subjects 250 --seconds 60 --every 3 "
-            "--fingers mixed --seed 0 --out runs/glove/reference-250.h5",
+            "--fingers library --seed 0 --out runs/glove/reference-250.h5",
         ),
         Step(
             "glove base model",

@@ -197,3 +197,41 @@ def test_a_process_pool_makes_what_the_loop_makes(tmp_path: Path) -> None:
         assert sorted(a.files) == sorted(b.files)
         for key in a.files:
             np.testing.assert_array_equal(a[key], b[key])
+
+
+def _options(command: str) -> tuple[list[str], dict[str, str]]:
+    """A chain command's ``--set`` values and its other ``--name value`` options."""
+    import shlex
+
+    words = shlex.split(command)
+    sets = [words[i + 1] for i, w in enumerate(words) if w == "--set"]
+    named = {
+        w[2:]: words[i + 1]
+        for i, w in enumerate(words[:-1])
+        if w.startswith("--") and w != "--set" and not words[i + 1].startswith("--")
+    }
+    return sets, named
+
+
+def test_the_chain_commands_name_settings_the_commands_accept() -> None:
+    """Every depth run's settings load through the strict loader, and the glove data names a
+    finger motion the reference capture accepts (the chain once named ``mixed``, which needs
+    an ICVL folder since the simulator stopped looking for one beside the checkout)."""
+    from handctl.fitting.chain import SHIPPED_DEPTH_RUN, rebuild_steps
+    from handctl.glove_model.reference import ReferenceConfig
+    from handctl.perception.training import resolve_config
+
+    steps = [s.command for s in rebuild_steps("train-0480..0483", Path("runs/d"))]
+    depth = [c for c in steps if c.startswith("handctl train depth ")]
+    assert depth and all(resolve_config("default", None, _options(c)[0]) for c in depth)
+    assert f"handctl fit ship runs/depth/{SHIPPED_DEPTH_RUN}/model.pt --kind depth_weights" in steps
+    (glove,) = [c for c in steps if c.startswith("handctl train glove-data ")]
+    _, named = _options(glove)
+    cfg = ReferenceConfig(
+        n_subjects=int(named["reference-subjects"]),
+        seconds=float(named["seconds"]),
+        every=int(named["every"]),
+        fingers=named["fingers"],
+        seed=int(named["seed"]),
+    )
+    assert cfg.fingers == "library"
