@@ -5,7 +5,10 @@ Five kinds of artifact are fitted (:data:`ARTIFACT_KINDS`), each shipped once in
 **stale** when its file no longer matches its manifest's sha256, or when an artifact it was
 fitted through has changed since (a learned merge fitted through other depth weights than the
 ones shipped now): :func:`artifact_status`. :func:`merge_check` is the same test for the merge a
-``handctl eval`` or ``handctl track`` runs against the depth weights it loads.
+``handctl eval`` or ``handctl track`` runs against the depth weights it loads. What a fit only
+started from (:data:`STARTING_POINTS`: the weights a network was fine-tuned from) is recorded but
+makes nothing stale: the network does not read it, and shipping it usually overwrites the file it
+started from.
 
 Not from the paper: its models are fitted once, by hand.
 """
@@ -37,6 +40,7 @@ from handctl.provenance import (
 
 __all__ = [
     "ARTIFACT_KINDS",
+    "STARTING_POINTS",
     "ArtifactStatus",
     "artifact_status",
     "find_models",
@@ -100,10 +104,16 @@ class ArtifactStatus:
         }
 
 
+#: Records of ``fitted_through`` that name where a fit started, not what its artifact works through.
+STARTING_POINTS = frozenset({"init_weights"})
+
+
 def _through_problems(manifest: Manifest) -> list[str]:
     """What has changed among the artifacts ``manifest`` was fitted through."""
     out = []
     for kind, record in manifest.fitted_through.items():
+        if kind in STARTING_POINTS:
+            continue
         now = resolve_recorded(str(record["path"]))
         if not now.is_file():
             out.append(f"fitted through {kind} {record['path']}, which is not there now")

@@ -104,6 +104,18 @@ def test_staleness_of_the_file_and_of_what_it_was_fitted_through(tmp_path: Path)
     assert any("not there now" in p for p in artifacts.artifact_status(merge).problems)
 
 
+def test_the_weights_a_network_started_from_make_it_not_stale(tmp_path: Path) -> None:
+    """Shipping a fine-tuned network overwrites the file it was fine-tuned from: the record of
+    where it started stays, and the network is not stale for it."""
+    init = _artifact(tmp_path, "depth_pose.pt", "v5")
+    net = _artifact(tmp_path, "model.pt", "v9")
+    _manifest(net, "depth_weights", fitted_through({"init_weights": init}))
+    init.write_text("v9")  # shipped over its starting point
+    status = artifacts.artifact_status(net)
+    assert not status.stale and status.problems == ()
+    assert status.manifest is not None and "init_weights" in status.manifest.fitted_through
+
+
 def test_every_shipped_artifact_has_a_manifest_that_matches_it() -> None:
     ship = artifacts.shipped_artifacts()
     assert tuple(ship) == artifacts.ARTIFACT_KINDS
