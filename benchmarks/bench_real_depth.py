@@ -28,7 +28,12 @@ lifted with the depth (:mod:`handctl.perception.mediapipe_rgbd`), detecting ever
 anew and in tracking (video) mode; ``finger_joints_error_mm`` is the mean over the 11 labelled
 finger joints (MediaPipe's wrist is one skin point, the palm and wrist nodes are derived).
 
-Run: ``python benchmarks/bench_real_depth.py [--model PT] [--repeats N] [--estimator E]``
+``--no-free-space`` gives the network's joints as they are, without the estimator's free-space
+carving (:mod:`handctl.perception.surface`): the label-free shares then say how the network
+alone does.
+
+Run: ``python benchmarks/bench_real_depth.py [--model PT] [--repeats N] [--no-free-space]
+[--estimator E]``
 """
 
 from __future__ import annotations
@@ -118,6 +123,13 @@ def main(argv: list[str] | None = None) -> int:
         "mirrors the frame, a check of whether the network reads it as mirrored)",
     )
     parser.add_argument(
+        "--free-space",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="keep the joints out of the free space in front of the observed surface (the "
+        "estimator's default); --no-free-space: the network's joints as they are",
+    )
+    parser.add_argument(
         "--estimator",
         choices=("depth", "mediapipe"),
         default="depth",
@@ -136,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    estimator = DepthPoseEstimator.load(args.model, hand=args.hand)
+    estimator = DepthPoseEstimator.load(args.model, hand=args.hand, free_space=args.free_space)
     intr = frame.intrinsics
     u, v = TORSO_PX
     z = frame.depth_mm[v, u] * 1e-3

@@ -37,6 +37,7 @@ from handctl.body.hand import JOINT_NAMES
 from handctl.errors import DatasetError, ShapeError
 from handctl.evaluation.perception import confidence_separation, error_summary, joint_errors_mm
 from handctl.geometry.camera import CameraIntrinsics
+from handctl.perception.surface import surface_depth_m
 
 if TYPE_CHECKING:
     from handctl.perception.datasets.base import DepthDataset
@@ -47,8 +48,6 @@ if TYPE_CHECKING:
 SURFACE_FRONT_M = 0.005
 #: A joint may lie this far behind the observed surface (inside the finger), m.
 SURFACE_BEHIND_M = 0.030
-#: Side of the window whose median depth is the surface at a joint's pixel, px.
-SURFACE_WINDOW_PX = 5
 #: α at or above which a joint is confident (the paper's threshold, Sec. 4.1).
 CONFIDENT_ALPHA = 0.4
 
@@ -88,19 +87,11 @@ def surface_checks(
     if depth_mm.shape != intrinsics.shape:
         raise ShapeError(f"depth image is {depth_mm.shape}, the intrinsics say {intrinsics.shape}")
     ok = np.isfinite(p).all(axis=1) & intrinsics.in_view(np.nan_to_num(p, nan=-1.0))
-    on = np.zeros(len(p), dtype=bool)
-    r = SURFACE_WINDOW_PX // 2
-    h, w = depth_mm.shape
-    uv = intrinsics.project(np.nan_to_num(p, nan=-1.0))
-    for j in np.flatnonzero(ok):
-        u, v = round(uv[j, 0]), round(uv[j, 1])
-        win = depth_mm[max(v - r, 0) : min(v + r + 1, h), max(u - r, 0) : min(u + r + 1, w)]
-        valid = win[win > 0]
-        if valid.size == 0:
-            continue
-        surface = float(np.median(valid)) * 1e-3
-        on[j] = surface - SURFACE_FRONT_M <= p[j, 2] <= surface + SURFACE_BEHIND_M
-    return on
+    uv = np.full((len(p), 2), np.nan)
+    uv[ok] = intrinsics.project(p[ok])
+    surface = surface_depth_m(depth_mm, uv)  # NaN: outside the image or no depth: off it
+    with np.errstate(invalid="ignore"):
+        return (surface - SURFACE_FRONT_M <= p[:, 2]) & (p[:, 2] <= surface + SURFACE_BEHIND_M)
 
 
 def surface_summary(

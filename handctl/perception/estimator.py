@@ -14,6 +14,12 @@ enter at the image border). The training renders are cut the same way
 (:func:`handctl.perception.crop.training_crop`), so the second window is the kind the network
 was trained on.
 
+Departure from the paper: each estimate's joints (after the second pass, where there is one)
+are kept out of the free space in front of the observed surface
+(:func:`handctl.perception.surface.carve_free_space`; ``free_space=False`` leaves the network's
+joints as they are): on real frames the network's fingertips fall a few pixels beside their
+fingers, over the background.
+
 Handedness: the network is a right-hand network. A left hand is estimated by mirroring the frame
 (``u -> W - 1 - u``, ``cx -> W - 1 - cx``, which is ``x -> -x`` in ``Sc``), estimating the right
 hand it shows, and mirroring the result back (``hand="left"``); the joints keep the names of
@@ -33,6 +39,7 @@ from handctl.errors import ConfigError, ShapeError
 from handctl.geometry.camera import CameraIntrinsics
 from handctl.perception.crop import HandCrop, check_frame, crop_at, crop_hand
 from handctl.perception.network import N_JOINTS, NetworkConfig
+from handctl.perception.surface import carve_free_space
 
 if TYPE_CHECKING:
     import torch
@@ -89,6 +96,9 @@ class DepthPoseEstimator:
         The weights' sidecar (provenance, metrics).
     hand : str
         ``right`` or ``left`` (a left hand is estimated on the mirrored frame).
+    free_space : bool
+        Keep the joints out of the free space in front of the observed surface (module
+        docstring).
     """
 
     def __init__(
@@ -99,10 +109,12 @@ class DepthPoseEstimator:
         device: str = "cpu",
         metadata: dict[str, Any] | None = None,
         hand: str = "right",
+        free_space: bool = True,
     ) -> None:
         if hand not in HANDS:
             raise ConfigError(f"hand must be one of {HANDS}, got {hand!r}")
         self.hand = hand
+        self.free_space = free_space
         self.model = model.to(device).eval()
         self.config = config
         self.device = device
@@ -118,7 +130,12 @@ class DepthPoseEstimator:
 
     @classmethod
     def load(
-        cls, path: str | Path | None = None, *, device: str = "cpu", hand: str = "right"
+        cls,
+        path: str | Path | None = None,
+        *,
+        device: str = "cpu",
+        hand: str = "right",
+        free_space: bool = True,
     ) -> DepthPoseEstimator:
         """Load weights (a state dict) and their JSON sidecar (same name, ``.json``).
 
@@ -130,6 +147,8 @@ class DepthPoseEstimator:
             ``cpu`` or ``cuda``.
         hand : str
             ``right`` or ``left``.
+        free_space : bool
+            See the class.
 
         Raises
         ------
@@ -152,7 +171,7 @@ class DepthPoseEstimator:
             raise ConfigError(f"{sidecar}: not a depth-pose sidecar ({exc})") from None
         model = build_network(config)
         load_state_dict_into(model, weights, device=device, what="depth-pose weights")
-        return cls(model, config, device=device, metadata=meta, hand=hand)
+        return cls(model, config, device=device, metadata=meta, hand=hand, free_space=free_space)
 
     @property
     def map_size(self) -> int:
@@ -254,6 +273,10 @@ class DepthPoseEstimator:
                 for i in again
             ]
             poses.update(zip(again, self._run(second), strict=True))
+        if self.free_space:
+            for i, pose in poses.items():
+                carved, _ = carve_free_space(pose.joints_Sc, frames[i], intrinsics)
+                poses[i] = replace(pose, joints_Sc=carved)
         return [poses[i] if i in poses else self._no_hand(crops[i][0]) for i in range(len(frames))]
 
     def _run(self, crops: list[tuple[HandCrop, np.ndarray]]) -> list[DepthPose]:

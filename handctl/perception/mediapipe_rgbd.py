@@ -36,11 +36,12 @@ from handctl.geometry.camera import CameraIntrinsics
 from handctl.perception.crop import CROP_SIZE_M, DEPTH_WINDOW_M, HandCrop, check_frame, empty_crop
 from handctl.perception.estimator import DepthPose
 from handctl.perception.joint_maps import MEDIAPIPE
+from handctl.perception.surface import JOINT_UNDER_SKIN_M, SURFACE_WINDOW_PX
 
 #: Side of the window whose median valid depth is the surface at a landmark, px.
-WINDOW_PX = 5
+WINDOW_PX = SURFACE_WINDOW_PX
 #: A lifted landmark is moved this far along its ray, from the skin into the finger, m.
-RAY_OFFSET_M = 0.008
+RAY_OFFSET_M = JOINT_UNDER_SKIN_M
 #: A depth window with an interquartile range above this straddles an edge, m.
 EDGE_IQR_M = 0.015
 #: α of a landmark whose depth is doubtful, as a share of the hand score.

@@ -12,6 +12,7 @@ from handctl.errors import ConfigError, ShapeError
 from handctl.geometry.camera import CameraIntrinsics, realsense_d435_depth
 from handctl.perception.datasets.nyu import open_nyu
 from handctl.perception.estimator import DEFAULT_WEIGHTS, DepthPose, DepthPoseEstimator
+from handctl.perception.surface import carve_free_space
 from handctl.session.samples import ViewState
 
 from perception_helpers import NYU_DIR, sim_frames, write_tiny_weights
@@ -55,9 +56,10 @@ def test_a_window_off_the_estimate_is_cropped_again_around_it(frames: list, tmp_
     """``recentre_m``: a first estimate off its window's centre gets a second pass in a window
     centred on it (here every frame, with a threshold of 0.1 mm); off (0), one pass."""
     weights = write_tiny_weights(tmp_path)
-    one = DepthPoseEstimator.load(weights)
+    # The network's own joints (the carving comes after both passes).
+    one = DepthPoseEstimator.load(weights, free_space=False)
     assert one.recentre_m == 0.0  # sidecars without the key (the shipped one): one pass
-    two = DepthPoseEstimator.load(weights)
+    two = DepthPoseEstimator.load(weights, free_space=False)
     two.recentre_m = 1e-4
     intr = frames[0][3]
     for first, second, f in zip(
@@ -97,6 +99,24 @@ def test_a_left_hand_is_the_mirrored_frames_right_hand(frames: list, tmp_path: P
     np.testing.assert_allclose(lp.crop.to_camera(n), lp.joints_Sc, atol=1e-9)
     with pytest.raises(ConfigError, match="hand"):
         DepthPoseEstimator.load(weights, hand="both")
+
+
+def test_joints_are_kept_out_of_the_free_space_unless_asked(frames: list, tmp_path: Path) -> None:
+    """``free_space`` (default): the network's joints carved out of the free space in front of
+    the observed surface, nothing else changed; off, the network's joints as they are."""
+    weights = write_tiny_weights(tmp_path)
+    raw = DepthPoseEstimator.load(weights, free_space=False)
+    carved = DepthPoseEstimator.load(weights)
+    assert carved.free_space and not raw.free_space
+    moved_any = False
+    for depth, _, _, intr in frames:
+        r, c = raw.estimate(depth, intr), carved.estimate(depth, intr)
+        expected, moved = carve_free_space(r.joints_Sc, depth, intr)
+        np.testing.assert_array_equal(c.joints_Sc, expected)
+        np.testing.assert_array_equal(c.alpha, r.alpha)
+        np.testing.assert_array_equal(c.crop.centre_Sc, r.crop.centre_Sc)
+        moved_any |= bool((moved > 0).any())
+    assert moved_any  # an untrained network's joints float in front of the hand
 
 
 def test_no_hand_is_an_answer_not_an_error(tiny: DepthPoseEstimator) -> None:
