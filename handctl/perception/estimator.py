@@ -18,7 +18,8 @@ Departure from the paper: each estimate's joints (after the second pass, where t
 are kept out of the free space in front of the observed surface
 (:func:`handctl.perception.surface.carve_free_space`; ``free_space=False`` leaves the network's
 joints as they are): on real frames the network's fingertips fall a few pixels beside their
-fingers, over the background.
+fingers, over the background. A joint in the free space with no surface near enough to move it
+to is contradicted by the observation: its α is set to 0.
 
 Handedness: the network is a right-hand network. A left hand is estimated by mirroring the frame
 (``u -> W - 1 - u``, ``cx -> W - 1 - cx``, which is ``x -> -x`` in ``Sc``), estimating the right
@@ -37,14 +38,13 @@ import numpy as np
 from handctl.checkpoint import load_json_file, load_state_dict_into
 from handctl.errors import ConfigError, ShapeError
 from handctl.geometry.camera import CameraIntrinsics
+from handctl.perception.confidence import Ambiguity, ambiguity, heatmap_alphas
 from handctl.perception.crop import HandCrop, check_frame, crop_at, crop_hand
 from handctl.perception.network import N_JOINTS, NetworkConfig
 from handctl.perception.surface import carve_free_space
 
 if TYPE_CHECKING:
     import torch
-
-    from handctl.perception.confidence import Ambiguity
 
 #: The weights shipped with handctl.
 DEFAULT_WEIGHTS = Path(__file__).resolve().parent / "weights" / "depth_pose.pt"
@@ -179,8 +179,6 @@ class DepthPoseEstimator:
         return self.config.input_size // 2
 
     def _no_hand(self, crop: HandCrop) -> DepthPose:
-        from handctl.perception.confidence import ambiguity
-
         alpha = np.zeros(N_JOINTS)
         s = self.map_size
         return DepthPose(
@@ -275,15 +273,15 @@ class DepthPoseEstimator:
             poses.update(zip(again, self._run(second), strict=True))
         if self.free_space:
             for i, pose in poses.items():
-                carved, _ = carve_free_space(pose.joints_Sc, frames[i], intrinsics)
-                poses[i] = replace(pose, joints_Sc=carved)
+                carved, _, stranded = carve_free_space(pose.joints_Sc, frames[i], intrinsics)
+                alpha = np.where(stranded, 0.0, pose.alpha)
+                poses[i] = replace(pose, joints_Sc=carved, alpha=alpha, ambiguity=ambiguity(alpha))
         return [poses[i] if i in poses else self._no_hand(crops[i][0]) for i in range(len(frames))]
 
     def _run(self, crops: list[tuple[HandCrop, np.ndarray]]) -> list[DepthPose]:
         """The network and the confidence on found crops (one batch)."""
         import torch
 
-        from handctl.perception.confidence import ambiguity, heatmap_alphas
         from handctl.perception.network import aggregate
 
         if not crops:

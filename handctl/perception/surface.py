@@ -12,8 +12,8 @@ finger) goes back along its ray to :data:`JOINT_UNDER_SKIN_M` under that surface
 the background, a far surface or a hole goes sideways, at its depth, to the nearest pixel whose
 surface it lies on (from ``front_m`` in front of it to :data:`JOINT_UNDER_SKIN_M` + ``front_m``
 behind), then to :data:`JOINT_UNDER_SKIN_M` under it; a joint with no such pixel within
-``reach_m`` stays. Joints on or behind the observed surface are never moved: they may be
-occluded.
+``reach_m`` stays, *stranded*: the observation contradicts it (the estimator gives it no
+confidence). Joints on or behind the observed surface are never moved: they may be occluded.
 
 Not from the paper: denseReg's joints come from the offset votes alone. The free-space constraint
 is the one that model-based depth trackers put on their hand models (e.g. Tagliasacchi et al.
@@ -145,7 +145,7 @@ def carve_free_space(
     *,
     front_m: float = FRONT_TOLERANCE_M,
     reach_m: float = REACH_M,
-) -> tuple[np.ndarray, np.ndarray]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Joints moved out of the free space in front of the observed surface (module docstring).
 
     Parameters
@@ -165,6 +165,8 @@ def carve_free_space(
     joints_Sc : ndarray, shape (J, 3), m
     moved_m : ndarray, shape (J,), m
         How far each joint was moved (0 for those left alone).
+    stranded : ndarray, shape (J,), bool
+        Joints in the free space with no surface within reach (left where they were).
     """
     p = np.asarray(joints_Sc, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3:
@@ -177,6 +179,7 @@ def carve_free_space(
     uv[usable] = intrinsics.project(p[usable])
     surface = surface_depth_m(depth_mm, uv)
     padded = _padded(depth_mm)
+    stranded = np.zeros(len(p), dtype=bool)
     for j in np.flatnonzero(usable):
         z = p[j, 2]
         s = surface[j]
@@ -189,6 +192,7 @@ def carve_free_space(
         radius = int(np.ceil(reach_m * max(intrinsics.fx, intrinsics.fy) / z))
         hit = _nearest_surface_pixel(depth_mm, padded, int(u), int(v), z, radius, front_m)
         if hit is None:
+            stranded[j] = True
             continue
         hu, hv, hs = hit
         z_new = max(z, hs + JOINT_UNDER_SKIN_M)
@@ -198,4 +202,4 @@ def carve_free_space(
             z_new,
         ]
     moved = np.where(usable, np.linalg.norm(np.nan_to_num(out - p), axis=1), 0.0)
-    return out, moved
+    return out, moved, stranded

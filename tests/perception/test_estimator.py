@@ -103,7 +103,8 @@ def test_a_left_hand_is_the_mirrored_frames_right_hand(frames: list, tmp_path: P
 
 def test_joints_are_kept_out_of_the_free_space_unless_asked(frames: list, tmp_path: Path) -> None:
     """``free_space`` (default): the network's joints carved out of the free space in front of
-    the observed surface, nothing else changed; off, the network's joints as they are."""
+    the observed surface, and no confidence for those left stranded in it; off, the network's
+    joints and confidences as they are."""
     weights = write_tiny_weights(tmp_path)
     raw = DepthPoseEstimator.load(weights, free_space=False)
     carved = DepthPoseEstimator.load(weights)
@@ -111,9 +112,10 @@ def test_joints_are_kept_out_of_the_free_space_unless_asked(frames: list, tmp_pa
     moved_any = False
     for depth, _, _, intr in frames:
         r, c = raw.estimate(depth, intr), carved.estimate(depth, intr)
-        expected, moved = carve_free_space(r.joints_Sc, depth, intr)
+        expected, moved, stranded = carve_free_space(r.joints_Sc, depth, intr)
         np.testing.assert_array_equal(c.joints_Sc, expected)
-        np.testing.assert_array_equal(c.alpha, r.alpha)
+        np.testing.assert_array_equal(c.alpha, np.where(stranded, 0.0, r.alpha))
+        assert c.ambiguity.n_low >= r.ambiguity.n_low
         np.testing.assert_array_equal(c.crop.centre_Sc, r.crop.centre_Sc)
         moved_any |= bool((moved > 0).any())
     assert moved_any  # an untrained network's joints float in front of the hand

@@ -65,11 +65,13 @@ def test_joints_in_the_free_space_are_moved_to_the_surface_and_no_others() -> No
             [np.nan, np.nan, np.nan],  # no estimate: stays
         ]
     )
-    out, moved = carve_free_space(joints, depth, INTR)
+    out, moved, stranded = carve_free_space(joints, depth, INTR)
     for j in (0, 1, 4, 5):
         np.testing.assert_array_equal(out[j], joints[j])
         assert moved[j] == 0.0
     assert np.isnan(out[6]).all() and moved[6] == 0.0
+    # Only the joint out of reach is left in the free space.
+    np.testing.assert_array_equal(stranded, [False, False, False, False, True, False, False])
     # Back along the ray, to a joint's depth under the surface.
     assert out[2, 2] == pytest.approx(s + JOINT_UNDER_SKIN_M)
     np.testing.assert_allclose(np.cross(out[2], joints[2]), 0.0, atol=1e-12)
@@ -89,8 +91,8 @@ def test_a_joint_over_a_hole_goes_to_the_surface_beside_it() -> None:
     depth = _scene()
     depth[230:250, 310:330] = 0  # a hole in the slab (a Kinect's missing finger pixels)
     s = SLAB_MM * 1e-3
-    out, moved = carve_free_space(_at(320, 240, s + 0.012)[None], depth, INTR)
-    assert moved[0] > 0
+    out, moved, stranded = carve_free_space(_at(320, 240, s + 0.012)[None], depth, INTR)
+    assert moved[0] > 0 and not stranded[0]
     (surface,) = surface_depth_m(depth, INTR.project(out))
     assert surface == pytest.approx(s) and out[0, 2] == pytest.approx(s + 0.012)
 
