@@ -1,6 +1,6 @@
 """Hostile and damaged input, class by class, through the ``handctl`` CLI: prints a table.
 
-Each probe class (``tests/session/hostile.py``: decompression bombs, stated sizes past the file
+Each probe class (``tests/helpers/hostile.py``: decompression bombs, stated sizes past the file
 or the cap, flipped bytes under a CRC, lengths past the end, foreign schemas, unusable images,
 pickled or random model files, nested JSON, out-of-range options, malformed profiles, NaN
 readings) runs in its own process under a 3 GiB address-space cap, and the table gives its exit
@@ -31,12 +31,12 @@ from pathlib import Path
 import numpy as np
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent / "tests" / "session"))
+sys.path.insert(0, str(HERE.parent / "tests"))  # the tests' helpers package
 
 from handctl.session.reader import SessionReader  # noqa: E402
 from handctl.session.recover import recover  # noqa: E402
 
-from hostile import CLI_PROBES, REPO, SESSION_CLASSES, run_capped  # noqa: E402
+from helpers.hostile import CLI_PROBES, REPO, SESSION_CLASSES, run_capped  # noqa: E402
 
 
 def _base_take(work: Path) -> Path:

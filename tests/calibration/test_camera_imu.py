@@ -25,7 +25,7 @@ from handctl.geometry import (
 from handctl.session.strip import strip_truth
 from handctl.sim.subject import Subject
 
-from calib_takes import CALIB_SUBJECT, record_apriltag
+from helpers.calib_takes import CALIB_SUBJECT, record_apriltag
 
 
 def _exp(v: np.ndarray) -> np.ndarray:

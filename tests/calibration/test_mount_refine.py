@@ -24,7 +24,7 @@ from handctl.geometry.quaternions import (
 )
 from handctl.geometry.rotations import rotation_angle, rotation_y, rotation_z
 
-from segment_takes import NS, small_rotation, synthetic_take
+from helpers.segment_takes import NS, small_rotation, synthetic_take
 
 HEADINGS_DEG = {"upper_arm": 2.0, "forearm": -1.5}
 

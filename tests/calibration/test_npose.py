@@ -26,7 +26,7 @@ from handctl.geometry import (
 from handctl.session.strip import strip_truth
 from handctl.sim.subject import Subject
 
-from calib_takes import CALIB_SUBJECT, record_protocol
+from helpers.calib_takes import CALIB_SUBJECT, record_protocol
 
 RATE_HZ = 100.0
 

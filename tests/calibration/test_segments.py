@@ -29,7 +29,7 @@ from handctl.calibration.segments import (
 from handctl.errors import CalibrationError, ShapeError
 from handctl.session.strip import strip_truth
 
-from segment_takes import TRUE_LENGTHS, small_rotation, synthetic_take
+from helpers.segment_takes import TRUE_LENGTHS, small_rotation, synthetic_take
 
 SEEDS = (0, 1, 2, 3)
 

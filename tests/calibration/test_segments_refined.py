@@ -17,7 +17,7 @@ from handctl.errors import CalibrationError
 from handctl.geometry.quaternions import matrix_from_quaternion, quaternion_from_rotvec
 from handctl.geometry.rotations import rotation_x
 
-from segment_takes import TRUE_LENGTHS, synthetic_take
+from helpers.segment_takes import TRUE_LENGTHS, synthetic_take
 
 
 def _tilted(mounts: dict, deg: float) -> dict:

@@ -1,17 +1,14 @@
-"""Bad command-line input, class by class (``tests/session/hostile.py``), each in a subprocess
+"""Bad command-line input, class by class (``tests/helpers/hostile.py``), each in a subprocess
 under a memory cap: exit != 0, at most two lines on stderr, no traceback, peak memory under
 1 GB, no hang. The probes that load the networks (eval) run under ``-m slow``."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "session"))
-
-from hostile import CLI_PROBES, Probe, run_capped
+from helpers.hostile import CLI_PROBES, Probe, run_capped
 
 
 @pytest.fixture(scope="module")

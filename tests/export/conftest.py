@@ -15,7 +15,7 @@ import pytest
 
 from handctl.export.skeleton import ExportMotion
 
-from export_takes import HAND_LENGTH_M, SUBJECT, bones_step, subjects_env
+from helpers.export_takes import HAND_LENGTH_M, SUBJECT, bones_step, subjects_env
 
 
 def _stand_ins() -> ModuleType:

@@ -8,10 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from export_helpers import rigid_residual_m
 
 from handctl.cli.main import main
 from handctl.export.skeleton import ExportMotion
+
+from helpers.export import rigid_residual_m
 
 bvhio = pytest.importorskip("bvhio", reason="bvhio (dev extra) reads the BVH back")
 glm = pytest.importorskip("glm", reason="PyGLM comes with bvhio")

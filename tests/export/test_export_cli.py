@@ -66,7 +66,7 @@ def test_a_profile_that_does_not_fit_is_refused(
 ) -> None:
     from handctl.calibration.profile import CalibrationProfile
 
-    from export_takes import SUBJECT, bones_step
+    from helpers.export_takes import SUBJECT, bones_step
 
     own = CalibrationProfile.for_subject(SUBJECT)
     other = CalibrationProfile("ci-other").with_sections(

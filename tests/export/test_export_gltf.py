@@ -15,12 +15,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from export_helpers import rigid_residual_m
 
 from handctl.cli.main import main
 from handctl.export.skeleton import ExportMotion
 
-from export_takes import subjects_env
+from helpers.export import rigid_residual_m
+from helpers.export_takes import subjects_env
 
 pygltflib = pytest.importorskip("pygltflib", reason="pygltflib (dev extra) reads the glTF back")
 

@@ -17,7 +17,7 @@ from handctl.glove_model.dataset import (
     write_glove_data,
 )
 
-from glove_helpers import as_depth_labels, small_reference
+from helpers.glove import as_depth_labels, small_reference
 
 
 def test_hdf5_round_trip_keeps_every_array_and_attribute(tmp_path: Path) -> None:

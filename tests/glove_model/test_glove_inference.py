@@ -17,7 +17,7 @@ from handctl.glove_model.model import (
     sidecar_path,
 )
 
-from glove_helpers import small_reference
+from helpers.glove import small_reference
 
 
 @pytest.fixture(scope="module")

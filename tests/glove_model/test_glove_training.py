@@ -23,7 +23,7 @@ from handctl.glove_model.training import (
     train_base,
 )
 
-from glove_helpers import as_depth_labels, small_reference, tiny_base
+from helpers.glove import as_depth_labels, small_reference, tiny_base
 
 
 @pytest.fixture(scope="module")

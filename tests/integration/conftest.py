@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from takes import PROTOCOL_S, record
+from helpers.takes import PROTOCOL_S, record
 
 
 @pytest.fixture(scope="session")

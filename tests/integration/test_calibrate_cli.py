@@ -17,7 +17,7 @@ from handctl.geometry.quaternions import quaternion_angle, quaternion_from_matri
 from handctl.session.strip import strip_truth
 from handctl.sim.subject import Subject
 
-from takes import record
+from helpers.takes import record
 
 SUBJECT = "ci-subject"
 EVERY = "2"  # every other depth frame: half the network time, still hundreds of updates

@@ -7,7 +7,7 @@ from pathlib import Path
 
 from mcap.reader import make_reader
 
-from takes import record
+from helpers.takes import record
 
 # Timing of the host, not content of the take.
 VOLATILE = {("session", "started_at_ns"), ("recording", "wall_s"), ("recording", "queue_peak")}

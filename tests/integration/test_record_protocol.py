@@ -11,7 +11,7 @@ import numpy as np
 
 from handctl.session.topics import TRUTH_HAND_JOINTS, TRUTH_PHASE
 
-from takes import PROTOCOL_S
+from helpers.takes import PROTOCOL_S
 
 RATES = {
     "/imu/head": ("sensor_msgs/msg/Imu", 100.0),

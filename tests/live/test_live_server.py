@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from live_foxglove_client import SDK_V1, WEBSOCKET_V1, decode, foxglove_client
 from websockets.exceptions import InvalidStatus
 
 from handctl.body.hand import N_ANGLES, N_JOINTS, default_hand_shape, forward_kinematics
@@ -34,6 +33,8 @@ from handctl.live.server import (
     is_local_host,
 )
 from handctl.session.samples import DepthImage, GloveSample, ImuSample
+
+from helpers.foxglove_client import SDK_V1, WEBSOCKET_V1, decode, foxglove_client
 
 
 def _estimate(t_ns: int = 5_000_000_000) -> FusedEstimate:

@@ -9,7 +9,6 @@ from typing import Any
 
 import numpy as np
 import pytest
-from live_foxglove_client import WEBSOCKET_V1, decode, foxglove_client
 
 from handctl.config.rig import load_rig
 from handctl.errors import ConfigError
@@ -27,6 +26,8 @@ from handctl.live.server import (
 )
 from handctl.live.tracker import LiveTracker, TrackerOptions, TrackerReport
 from handctl.session.topics import DEPTH_IMAGE, GLOVE_RAW
+
+from helpers.foxglove_client import WEBSOCKET_V1, decode, foxglove_client
 
 DURATION_S = 4.0
 GLOVE_HZ = 60.0

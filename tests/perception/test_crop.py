@@ -18,7 +18,7 @@ from handctl.perception.crop import (
 from handctl.session.samples import ViewState
 from handctl.sim.depth_render import Box, Scene, Surface, render_depth
 
-from perception_helpers import NYU_DIR, NYU_INTRINSICS, nyu_frame, sim_frames
+from helpers.perception import NYU_DIR, NYU_INTRINSICS, nyu_frame, sim_frames
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dataset_fixtures import depth_frame, hand_points, line, to_uvd, write_nyu, write_png16
 
 from handctl.body.hand import JOINT_INDEX, JOINT_NAMES
 from handctl.errors import ConfigError, DatasetError
@@ -22,7 +21,8 @@ from handctl.perception.joint_maps import (
     NYU,
 )
 
-from perception_helpers import NYU_DIR
+from helpers.dataset_fixtures import depth_frame, hand_points, line, to_uvd, write_nyu, write_png16
+from helpers.perception import NYU_DIR
 
 
 def check_mapped(joints_Sc: np.ndarray, points: np.ndarray, jmap, atol: float = 1e-5) -> None:
@@ -188,7 +188,7 @@ def test_specs() -> None:
 
 @pytest.mark.skipif(not NYU_DIR.is_dir(), reason="shared NYU frame absent (../shared/data/nyu)")
 def test_shared_nyu_frame_reads_with_its_labels_on_the_hand() -> None:
-    from perception_helpers import nyu_frame
+    from helpers.perception import nyu_frame
 
     ds = open_dataset("nyu", NYU_DIR)
     frame = ds[0]

@@ -15,7 +15,7 @@ from handctl.perception.estimator import DEFAULT_WEIGHTS, DepthPose, DepthPoseEs
 from handctl.perception.surface import carve_free_space
 from handctl.session.samples import ViewState
 
-from perception_helpers import NYU_DIR, sim_frames, write_tiny_weights
+from helpers.perception import NYU_DIR, sim_frames, write_tiny_weights
 
 shipped = pytest.mark.skipif(not DEFAULT_WEIGHTS.is_file(), reason="no shipped weights yet")
 

@@ -18,7 +18,7 @@ from handctl.perception.mediapipe_rgbd import (
     lift_landmarks,
 )
 
-from perception_helpers import NYU_DIR
+from helpers.perception import NYU_DIR
 
 INTR = CameraIntrinsics(64, 48, 60.0, 60.0, 32.0, 24.0)
 

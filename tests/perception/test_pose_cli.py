@@ -7,13 +7,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dataset_fixtures import depth_frame, write_nyu, write_png16
 
 from handctl.cli.main import main
 from handctl.errors import DatasetError, ShapeError
 from handctl.evaluation.pose_frames import depth_images, parse_intrinsics, read_depth_image
 
-from perception_helpers import write_tiny_weights
+from helpers.dataset_fixtures import depth_frame, write_nyu, write_png16
+from helpers.perception import write_tiny_weights
 
 
 def test_depth_images_in_each_layout(tmp_path: Path) -> None:

@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from dataset_fixtures import write_nyu
 
 from handctl.body.hand import JOINT_NAMES
 from handctl.cli.main import main
@@ -22,7 +21,8 @@ from handctl.perception.estimator import DepthPoseEstimator
 from handctl.perception.network import build_network, targets
 from handctl.perception.training import loss_terms, tiny_config, train
 
-from perception_helpers import write_tiny_weights
+from helpers.dataset_fixtures import write_nyu
+from helpers.perception import write_tiny_weights
 
 
 @pytest.fixture(scope="module")

@@ -24,7 +24,7 @@ from handctl.session.samples import (
 )
 from handctl.session.writer import SessionWriter
 
-from session_factories import NS, imu_stream
+from helpers.session_factories import NS, imu_stream
 
 IMAGE_TOPICS = {topics.DEPTH_IMAGE, topics.COLOR_IMAGE}
 

@@ -13,7 +13,7 @@ from handctl.session.reader import SessionReader
 from handctl.session.samples import DepthImage, GloveSample, ImuSample, TextSample
 from handctl.session.writer import SessionWriter
 
-from session_factories import NS, imu_stream, one_of_each, write_small_take
+from helpers.session_factories import NS, imu_stream, one_of_each, write_small_take
 
 
 def test_every_sample_type_round_trips_through_a_file(tmp_path: Path) -> None:

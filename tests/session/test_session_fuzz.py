@@ -16,7 +16,7 @@ from mcap.writer import Writer
 from handctl.errors import SessionFormatError
 from handctl.session.reader import SessionReader
 
-from session_factories import write_small_take
+from helpers.session_factories import write_small_take
 
 FUZZ = settings(
     max_examples=60,

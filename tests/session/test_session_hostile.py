@@ -1,4 +1,4 @@
-"""Hostile and damaged session files, by class (tests/session/hostile.py), through the CLI in a
+"""Hostile and damaged session files, by class (tests/helpers/hostile.py), through the CLI in a
 subprocess under a memory cap: no traceback, at most two lines on stderr, peak memory under
 1 GB, no hang, and an exit status that says the input was bad. Then recover's promise: one
 flipped bit in the middle of a take costs at most the chunk it hit."""
@@ -14,7 +14,7 @@ from hypothesis import strategies as st
 
 from handctl.session.recover import EXIT_DATA_LOST, recover
 
-from hostile import SESSION_CLASSES, flipped, run_capped, write_take
+from helpers.hostile import SESSION_CLASSES, flipped, run_capped, write_take
 
 #: Classes whose damage lies in the summary only: recover rebuilds it and loses nothing.
 _SUMMARY_ONLY = {"huge compressed size", "huge message index"}

@@ -13,7 +13,7 @@ from handctl.session.inspect import summarize
 from handctl.session.samples import TextSample
 from handctl.session.writer import SessionWriter
 
-from session_factories import NS, imu_stream
+from helpers.session_factories import NS, imu_stream
 
 
 def test_summary_reports_rates_gaps_and_metadata(tmp_path: Path) -> None:

@@ -16,7 +16,7 @@ from handctl.session import topics
 from handctl.session.samples import TextSample
 from handctl.session.writer import SessionWriter
 
-from session_factories import NS, one_of_each, write_small_take
+from helpers.session_factories import NS, one_of_each, write_small_take
 
 EXPECTED_TYPES = {
     topics.IMU_HEAD: "sensor_msgs/msg/Imu",

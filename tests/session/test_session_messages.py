@@ -13,7 +13,7 @@ from handctl.errors import SessionFormatError
 from handctl.session import messages
 from handctl.session.samples import ColorImage, DepthImage, ImuSample
 
-from session_factories import one_of_each
+from helpers.session_factories import one_of_each
 
 
 def _ros_encoder(type_name: str):

@@ -17,7 +17,7 @@ from handctl.session.messages import decode
 from handctl.session.reader import Sample, SessionReader
 from handctl.session.writer import SessionWriter
 
-from session_factories import write_small_take
+from helpers.session_factories import write_small_take
 
 
 def _library(reader: SessionReader, wanted: list[str], start: int | None, end: int | None):

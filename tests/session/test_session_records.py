@@ -21,7 +21,7 @@ from handctl.session.records import (
     max_chunk_bytes,
 )
 
-from hostile import restated, write_take
+from helpers.hostile import restated, write_take
 
 RAW = bytes(range(256)) * 64
 BIG = 64 << 20  # what a small frame inflates to

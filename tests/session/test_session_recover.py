@@ -22,7 +22,7 @@ from handctl.session.recover import RECOVERY_METADATA, recover
 from handctl.session.samples import ImuSample
 from handctl.session.writer import SessionWriter
 
-from session_factories import NS, write_small_take
+from helpers.session_factories import NS, write_small_take
 
 REPO = Path(handctl.__file__).resolve().parents[1]
 

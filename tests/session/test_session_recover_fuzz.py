@@ -17,7 +17,7 @@ from hypothesis import strategies as st
 from handctl.session.reader import SessionReader
 from handctl.session.recover import recover
 
-from hostile import length_past_end, write_take
+from helpers.hostile import length_past_end, write_take
 
 FUZZ = settings(
     max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]

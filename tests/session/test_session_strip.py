@@ -12,7 +12,7 @@ from handctl.session.reader import SessionReader
 from handctl.session.strip import strip_truth
 from handctl.session.writer import SessionWriter
 
-from session_factories import one_of_each
+from helpers.session_factories import one_of_each
 
 
 def test_strip_keeps_sensors_and_drops_truth(tmp_path: Path) -> None:

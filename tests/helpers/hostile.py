@@ -31,7 +31,7 @@ from handctl.session import mcapfile, topics
 from handctl.session.reader import SessionReader
 from handctl.session.records import iter_records
 
-from session_factories import write_small_take
+from helpers.session_factories import write_small_take
 
 _FOOTER = struct.Struct("<BQQQI")
 _MAGIC = 8

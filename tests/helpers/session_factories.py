@@ -1,5 +1,4 @@
-"""Sample factories shared by the session tests (imported by name: pytest puts this folder on
-sys.path)."""
+"""Sample factories shared by the session tests."""
 
 from __future__ import annotations
 
