@@ -15,6 +15,12 @@ joints); exits with a message when it is absent. Prints one JSON object per case
   centre (a 3 x 3 x 3 grid, steps of 15 mm): the mean, spread and worst of the mean error and
   the share of crops with the finger order right. One real frame is one sample: a network whose
   answer turns over when its window moves by a finger's width is not yet right on it;
+- ``nyu_frame_1_distances``: the frame as if the hand were nearer or farther along the optical
+  axis (by :data:`DISTANCE_SHIFTS_M`: the image scaled about the principal point by the ratio of
+  the hand's depths, nearest-neighbour, every depth shifted; the labels' depth shifted with it;
+  an approximation that treats the hand as thin against its distance): the mean error, the
+  label-free shares and whether a hand was found at each distance, the crop from the depth. Other
+  cameras see hands at other distances than this Kinect frame's 0.76 m;
 - ``no_hand_torso``: the crop centred on the subject's chest (pixel (380, 400), about 0.98 m,
   more than 15 cm from every labelled joint): how many joints come out confident (α ≥ 0.4;
   should be none) and whether the hand is judged ambiguous (it should be).
@@ -164,7 +170,42 @@ def main(argv: list[str] | None = None) -> int:
 
         print(json.dumps(case(name, estimate, frame, args.repeats, name != "no_hand_torso")))
     print(json.dumps(jittered(estimator, frame)))
+    print(json.dumps(distances(estimator, frame)))
     return 0
+
+
+#: Shifts of the hand along the optical axis in ``nyu_frame_1_distances``, m.
+DISTANCE_SHIFTS_M = (-0.3, -0.2, -0.1, 0.15, 0.3)
+
+
+def distances(estimator: DepthPoseEstimator, frame) -> dict:
+    """The NYU figures with the hand moved along the optical axis (module docstring)."""
+    import cv2
+
+    intr, lab = frame.intrinsics, frame.labelled
+    z0 = float(frame.joints_Sc[lab, 2].mean())
+    rows = []
+    for dz in DISTANCE_SHIFTS_M:
+        k = z0 / (z0 + dz)
+        warp = np.array([[k, 0.0, (1 - k) * intr.cx], [0.0, k, (1 - k) * intr.cy]])
+        depth = cv2.warpAffine(
+            frame.depth_mm, warp, (intr.width, intr.height), flags=cv2.INTER_NEAREST, borderValue=0
+        )
+        shifted = np.clip(depth.astype(np.int64) + round(1000 * dz), 1, 65535)
+        depth = np.where(depth > 0, shifted, 0).astype(np.uint16)
+        truth = frame.joints_Sc + np.array([0.0, 0.0, dz])
+        pose = estimator.estimate(depth, intr)
+        on = surface_checks(pose.joints_Sc, depth, intr)
+        err = 1000.0 * np.linalg.norm(pose.joints_Sc - truth, axis=1)[lab]
+        rows.append(
+            {
+                "hand_depth_m": round(z0 + dz, 3),
+                "found": bool(pose.found),
+                "mean_error_mm": float(err.mean()) if pose.found else None,
+                **surface_summary(on[None], pose.alpha[None], np.array([pose.found])),
+            }
+        )
+    return {"case": "nyu_frame_1_distances", "rows": rows}
 
 
 #: Offsets of the jittered crops along each camera axis, m.
