@@ -27,10 +27,10 @@ ICVL_DIR = Path(__file__).resolve().parents[2] / "shared" / "data" / "icvl"
 def icvl_fingers() -> str:
     """``sim.fingers`` driving the simulated fingers with real ICVL motion from ../shared.
 
-    The shipped models were fitted on ICVL-driven takes; the tests that hold them to accuracy
-    targets use this until the models are rebuilt on the hand-motion library (issue 22). Skips
-    when ../shared is absent.
+    Held-out real motion for the tests that hold the shipped models to accuracy targets on it
+    (the glove base is fitted on the motion library only; the depth weights' earlier runs saw
+    ICVL-driven renders, their last run library ones). Skips when ../shared is absent.
     """
     if not ICVL_DIR.is_dir():
-        pytest.skip(f"ICVL labels absent ({ICVL_DIR}); the shipped models were fitted on them")
+        pytest.skip(f"ICVL labels absent ({ICVL_DIR}): no held-out real finger motion")
     return f"icvl:{ICVL_DIR}"

@@ -27,29 +27,44 @@ def shipped() -> object:
     return load_glove_model()
 
 
-def test_shipped_base_model_predicts_angles_of_unseen_users(
-    shipped: object, icvl_fingers: str
-) -> None:
+def _generic_accuracy(model: object, fingers: str) -> tuple[float, float, float]:
+    """MAE, spread (mean absolute deviation from the mean pose) and the median per-joint
+    correlation of the model's angles on 8 users it never saw (5 s each), rad."""
+    data = small_reference(8, 5.0, first=9100, fingers=fingers)
+    pred = model.predict(data.readings)  # type: ignore[attr-defined]
+    assert pred.shape == (len(data), 21) and pred.dtype == np.float64
+    mae = float(np.abs(pred - data.angles).mean())
+    spread = float(np.abs(data.angles - data.angles.mean(axis=0)).mean())
+    corr = [np.corrcoef(pred[:, j], data.angles[:, j])[0, 1] for j in range(pred.shape[1])]
+    return mae, spread, float(np.nanmedian(corr))
+
+
+def test_shipped_base_model_predicts_angles_of_unseen_users(shipped: object) -> None:
     meta = shipped.metadata  # type: ignore[attr-defined]
     assert shipped.kind == "base" and meta["data"]["label_source"] == "reference"  # type: ignore[attr-defined]
     # Trained only on reference subjects, never on the held-out eval-* names.
     assert all(s.startswith("train-") for s in meta["data"]["subjects"])
-    # Subjects it never saw, moving their fingers through ICVL motion: the shipped base model
-    # was fitted on ICVL and the old synthetic poses; on the hand-motion library its MAE (0.296
-    # rad) is above the spread (0.275 rad) until it is rebuilt on the library (issue 22).
-    data = small_reference(2, 10.0, first=9100, fingers=icvl_fingers)
-    pred = shipped.predict(data.readings)  # type: ignore[attr-defined]
-    assert pred.shape == (len(data), 21) and pred.dtype == np.float64
-    mae = float(np.abs(pred - data.angles).mean())
-    spread = float(np.abs(data.angles - data.angles.mean(axis=0)).mean())
     # New hands fit the glove differently (the domain gap personalisation closes), so the
-    # generic model is only somewhat better than the best constant pose; but it follows the
-    # motion of most joints.
-    assert mae < spread
-    corr = [np.corrcoef(pred[:, j], data.angles[:, j])[0, 1] for j in range(pred.shape[1])]
-    assert float(np.nanmedian(corr)) > 0.5
+    # generic model is only somewhat better than the best constant pose (measured: MAE 0.77 of
+    # the spread); but it follows the motion of most joints (median correlation 0.69).
+    mae, spread, corr = _generic_accuracy(shipped, "library")
+    assert mae < 0.9 * spread and corr > 0.5
     # A single reading works too, and gives the same as within a batch.
-    np.testing.assert_allclose(shipped.predict(data.readings[3]), pred[3:4], atol=1e-5)  # type: ignore[attr-defined]
+    data = small_reference(1, 1.0, first=9100)
+    np.testing.assert_allclose(
+        shipped.predict(data.readings[3]),  # type: ignore[attr-defined]
+        shipped.predict(data.readings)[3:4],  # type: ignore[attr-defined]
+        atol=1e-5,
+    )
+
+
+def test_shipped_base_model_follows_real_motion_it_never_saw(
+    shipped: object, icvl_fingers: str
+) -> None:
+    """Held-out real finger motion (ICVL): the base model is fitted on the motion library only
+    (measured: MAE 0.84 of the spread, median correlation 0.56)."""
+    mae, spread, corr = _generic_accuracy(shipped, icvl_fingers)
+    assert mae < spread and corr > 0.5
 
 
 def test_bad_readings_are_rejected_or_masked(shipped: object) -> None:

@@ -195,9 +195,9 @@ def test_nyu_frame_joints_match_the_labels() -> None:
 @pytest.mark.slow
 def test_shipped_weights_accuracy_on_a_held_out_subject(icvl_fingers: str) -> None:
     est = DepthPoseEstimator.load()
-    # ICVL finger motion until the weights are rebuilt on the hand-motion library (issue 22):
-    # they were fitted on ICVL-driven takes, and on library motion this subject measures
-    # 15.2 mm.
+    # Real (ICVL) finger motion, which the renders of the shipped weights' last run (v9) never
+    # drove; the runs before it did. With library motion this subject's take is harder: 15.9 mm
+    # (15.2 mm with the weights before v9).
     times = np.arange(12.0, 60.0, 0.5)
     frames = sim_frames("eval-accuracy", "protocol", times, duration_s=60.0, fingers=icvl_fingers)
     errs = []
@@ -209,6 +209,6 @@ def test_shipped_weights_accuracy_on_a_held_out_subject(icvl_fingers: str) -> No
             else:
                 errs.append(np.inf)
     assert len(errs) > 40
-    # The issue asks for 15 mm; the shipped weights measure 12.0 mm here (the previous ones
-    # 16.7 mm with the same crop), so this also guards against regressions.
+    # The issue asks for 15 mm; the shipped weights measure 10.8 mm here (12.0 mm and 16.7 mm
+    # the two before them, with the same crop), so this also guards against regressions.
     assert np.mean(np.minimum(errs, 300.0)) < 15.0
