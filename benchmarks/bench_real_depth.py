@@ -21,6 +21,10 @@ joints); exits with a message when it is absent. Prints one JSON object per case
   an approximation that treats the hand as thin against its distance): the mean error, the
   label-free shares and whether a hand was found at each distance, the crop from the depth. Other
   cameras see hands at other distances than this Kinect frame's 0.76 m;
+- ``no_hand_forearm``: the crop centred on the forearm, :data:`FOREARM_M` from the labelled wrist
+  points' middle on the line from the palm label through it, at the observed depth there (the
+  crop then holds the forearm and the wrist, not the fingers): the same two figures as for the
+  torso;
 - ``no_hand_torso``: the crop centred on the subject's chest (pixel (380, 400), about 0.98 m,
   more than 15 cm from every labelled joint): how many joints come out confident (α ≥ 0.4;
   should be none) and whether the hand is judged ambiguous (it should be).
@@ -60,6 +64,7 @@ from handctl.perception.estimator import DepthPose, DepthPoseEstimator
 
 NYU_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "nyu"
 TORSO_PX = (380, 400)
+FOREARM_M = 0.15
 TARGET_MM = 20.0
 
 
@@ -162,16 +167,36 @@ def main(argv: list[str] | None = None) -> int:
     gap = np.linalg.norm(frame.joints_Sc[frame.labelled] - torso, axis=1).min()
     assert gap > 0.15, f"the torso point lies {gap:.3f} m from a labelled joint"
     palm = frame.joints_Sc[JOINT_INDEX["palm"]]
-    cases = (("nyu_frame_1", None), ("nyu_frame_1_palm_crop", palm), ("no_hand_torso", torso))
+    cases = (
+        ("nyu_frame_1", None),
+        ("nyu_frame_1_palm_crop", palm),
+        ("no_hand_forearm", forearm_point(frame)),
+        ("no_hand_torso", torso),
+    )
     for name, hint in cases:
 
         def estimate(hint: np.ndarray | None = hint) -> DepthPose:
             return estimator.estimate(frame.depth_mm, intr, hint)
 
-        print(json.dumps(case(name, estimate, frame, args.repeats, name != "no_hand_torso")))
+        scored = not name.startswith("no_hand")
+        print(json.dumps(case(name, estimate, frame, args.repeats, scored)))
     print(json.dumps(jittered(estimator, frame)))
     print(json.dumps(distances(estimator, frame)))
     return 0
+
+
+def forearm_point(frame) -> np.ndarray:
+    """The ``no_hand_forearm`` crop centre (module docstring), camera frame, m."""
+    j = frame.joints_Sc
+    wrist = 0.5 * (j[JOINT_INDEX["wrist_radial"]] + j[JOINT_INDEX["wrist_ulnar"]])
+    along = wrist - j[JOINT_INDEX["palm"]]
+    u, v = np.rint(
+        frame.intrinsics.project((wrist + FOREARM_M * along / np.linalg.norm(along))[None])[0]
+    )
+    win = frame.depth_mm[int(v) - 2 : int(v) + 3, int(u) - 2 : int(u) + 3]
+    z = float(np.median(win[win > 0])) * 1e-3
+    intr = frame.intrinsics
+    return np.array([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z])
 
 
 #: Shifts of the hand along the optical axis in ``nyu_frame_1_distances``, m.
