@@ -328,6 +328,12 @@ def eval_depth(
         "--hand",
         help="right or left: a left hand is estimated on the mirrored frame (depth estimator).",
     ),
+    free_space: bool = typer.Option(
+        True,
+        "--free-space/--no-free-space",
+        help="Keep the joints out of the free space in front of the observed surface (depth "
+        "estimator; --no-free-space: the network's joints as they are).",
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the figures as JSON."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
@@ -354,7 +360,7 @@ def eval_depth(
 
         estimator = MediaPipeRGBDEstimator.load()
     else:
-        estimator = DepthPoseEstimator.load(model, device=device, hand=hand)
+        estimator = DepthPoseEstimator.load(model, device=device, hand=hand, free_space=free_space)
     with task_progress(enabled=not quiet and not as_json) as update:
         result = evaluate_depth_dataset(
             estimator,

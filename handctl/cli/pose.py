@@ -42,6 +42,12 @@ def pose(
         "--hand",
         help="right or left: a left hand is estimated on the mirrored frame (depth estimator).",
     ),
+    free_space: bool = typer.Option(
+        True,
+        "--free-space/--no-free-space",
+        help="Keep the joints out of the free space in front of the observed surface (depth "
+        "estimator; --no-free-space: the network's joints as they are).",
+    ),
     as_json: bool = typer.Option(False, "--json", help="Print the poses as JSON."),
     quiet: bool = typer.Option(False, "--quiet", "-q", help="No progress bar."),
 ) -> None:
@@ -71,7 +77,7 @@ def pose(
 
         estimator = MediaPipeRGBDEstimator.load()
     else:
-        estimator = DepthPoseEstimator.load(model, hand=hand)
+        estimator = DepthPoseEstimator.load(model, hand=hand, free_space=free_space)
     with task_progress(enabled=not quiet and not as_json and len(files) > 1) as update:
         results = pose_frames(
             files,

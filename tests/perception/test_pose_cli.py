@@ -13,7 +13,7 @@ from handctl.errors import DatasetError, ShapeError
 from handctl.evaluation.pose_frames import depth_images, parse_intrinsics, read_depth_image
 
 from helpers.dataset_fixtures import depth_frame, write_nyu, write_png16
-from helpers.perception import write_tiny_weights
+from helpers.perception import sim_frames, write_tiny_weights
 
 
 def test_depth_images_in_each_layout(tmp_path: Path) -> None:
@@ -66,6 +66,25 @@ def test_pose_cli_writes_overlays_and_json(
     assert "overlay" in capsys.readouterr().err
     assert main(["pose", str(folder), "--intrinsics", "1,2"]) == 6
     assert main(["pose", str(tmp_path / "none.png"), "--intrinsics", "1,1,1,1"]) == 7
+
+
+def test_no_free_space_gives_the_networks_joints(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``--no-free-space``: the network's joints as they are, which the untrained one floats
+    off the surface; by default they are carved onto it."""
+    weights = write_tiny_weights(tmp_path / "w")
+    depth, _, _, intr = sim_frames("ci-pose-free-space", "free", np.array([6.0]))[0]
+    write_png16(tmp_path / "f.png", depth)
+    args = ["pose", str(tmp_path / "f.png"), "--model", str(weights), "--json", "-q"]
+    args += ["--intrinsics", f"{intr.fx},{intr.fy},{intr.cx},{intr.cy}"]
+    args += ["--out", str(tmp_path / "out")]
+    assert main(args) == 0
+    (carved,) = json.loads(capsys.readouterr().out)
+    assert main([*args, "--no-free-space"]) == 0
+    (raw,) = json.loads(capsys.readouterr().out)
+    assert carved["found"] and raw["found"]
+    assert raw["joints_on_surface"] < carved["joints_on_surface"]
 
 
 def test_colour_images_pair_with_their_depth(tmp_path: Path) -> None:
