@@ -60,7 +60,9 @@ import numpy as np
 
 from handctl.body.hand import FINGERS, JOINT_INDEX, JOINT_NAMES
 from handctl.evaluation.depth_dataset import CONFIDENT_ALPHA, surface_checks, surface_summary
+from handctl.perception.datasets.base import uvd_to_camera
 from handctl.perception.estimator import DepthPose, DepthPoseEstimator
+from handctl.perception.surface import surface_depth_m
 
 NYU_DIR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "nyu"
 TORSO_PX = (380, 400)
@@ -190,13 +192,11 @@ def forearm_point(frame) -> np.ndarray:
     j = frame.joints_Sc
     wrist = 0.5 * (j[JOINT_INDEX["wrist_radial"]] + j[JOINT_INDEX["wrist_ulnar"]])
     along = wrist - j[JOINT_INDEX["palm"]]
-    u, v = np.rint(
-        frame.intrinsics.project((wrist + FOREARM_M * along / np.linalg.norm(along))[None])[0]
-    )
-    win = frame.depth_mm[int(v) - 2 : int(v) + 3, int(u) - 2 : int(u) + 3]
-    z = float(np.median(win[win > 0])) * 1e-3
     intr = frame.intrinsics
-    return np.array([(u - intr.cx) * z / intr.fx, (v - intr.cy) * z / intr.fy, z])
+    uv = intr.project((wrist + FOREARM_M * along / np.linalg.norm(along))[None])
+    uv = np.rint(uv)
+    (z,) = surface_depth_m(frame.depth_mm, uv)
+    return uvd_to_camera(np.array([uv[0, 0], uv[0, 1], 1000.0 * z]), intr)
 
 
 #: Shifts of the hand along the optical axis in ``nyu_frame_1_distances``, m.

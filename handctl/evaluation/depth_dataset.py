@@ -90,8 +90,7 @@ def surface_checks(
     uv = np.full((len(p), 2), np.nan)
     uv[ok] = intrinsics.project(p[ok])
     surface = surface_depth_m(depth_mm, uv)  # NaN: outside the image or no depth: off it
-    with np.errstate(invalid="ignore"):
-        return (surface - SURFACE_FRONT_M <= p[:, 2]) & (p[:, 2] <= surface + SURFACE_BEHIND_M)
+    return (surface - SURFACE_FRONT_M <= p[:, 2]) & (p[:, 2] <= surface + SURFACE_BEHIND_M)
 
 
 def surface_summary(

@@ -71,7 +71,9 @@ def _window_medians(padded: np.ndarray, iuv: np.ndarray) -> np.ndarray:
     return np.where(n > 0, (lo + hi) * 0.5e-3, np.nan)
 
 
-def surface_depth_m(depth_mm: np.ndarray, uv_px: np.ndarray) -> np.ndarray:
+def surface_depth_m(
+    depth_mm: np.ndarray, uv_px: np.ndarray, *, padded: np.ndarray | None = None
+) -> np.ndarray:
     """The observed surface's depth at pixels (module docstring).
 
     Parameters
@@ -80,6 +82,9 @@ def surface_depth_m(depth_mm: np.ndarray, uv_px: np.ndarray) -> np.ndarray:
         Depth, mm (0 = no data).
     uv_px : ndarray, shape (K, 2)
         Pixels (u, v); rounded to the nearest.
+    padded : ndarray, optional
+        ``depth_mm`` already padded by half a window (a caller that looks up more windows of
+        the same frame pads it once).
 
     Returns
     -------
@@ -98,7 +103,7 @@ def surface_depth_m(depth_mm: np.ndarray, uv_px: np.ndarray) -> np.ndarray:
     iuv[ok] = np.rint(uv[ok]).astype(np.intp)
     ok &= (iuv[:, 0] >= 0) & (iuv[:, 0] < w) & (iuv[:, 1] >= 0) & (iuv[:, 1] < h)
     if ok.any():
-        out[ok] = _window_medians(_padded(depth_mm), iuv[ok])
+        out[ok] = _window_medians(padded if padded is not None else _padded(depth_mm), iuv[ok])
     return out
 
 
@@ -177,8 +182,8 @@ def carve_free_space(
     usable = np.isfinite(p).all(axis=1) & (np.nan_to_num(p[:, 2]) > 0)
     uv = np.full((len(p), 2), np.nan)
     uv[usable] = intrinsics.project(p[usable])
-    surface = surface_depth_m(depth_mm, uv)
     padded = _padded(depth_mm)
+    surface = surface_depth_m(depth_mm, uv, padded=padded)
     stranded = np.zeros(len(p), dtype=bool)
     for j in np.flatnonzero(usable):
         z = p[j, 2]
