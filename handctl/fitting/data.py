@@ -3,12 +3,14 @@
 :func:`make_user_data` makes one user's folder (:mod:`handctl.fitting.inputs` says what the fits
 read from it): the whole demo run (:func:`handctl.pipeline.demo.run_demo`: calibration take,
 AprilTag take, calibration, side-tuning on the depth labels, test take and its evaluation), then
-the test take's depth track (``test.track.npz``). It depends on its arguments and the shipped
-artifacts alone and touches nothing outside its folder, so a process pool can map it over users;
-:func:`make_data` maps it in this process. A folder is finished when its ``fit-data.json``
-lies beside the rest; a user whose folder is finished with the same inputs (the plan, the device
-and the sha256 of the artifacts the run goes through) is kept, so an interrupted run goes on
-where it stopped, and a new depth network or label prior remakes every user.
+the test take's depth track (``test.track.npz``); then it removes what no fit reads (the report
+and the two calibration takes, about 1.5 GB of a user's 2 GB). It depends on its arguments and
+the shipped artifacts alone and touches nothing outside its folder, so a process pool can map it
+over users; :func:`make_data` maps it in this process. A folder is finished when its
+``fit-data.json`` lies beside the rest; a user whose folder is finished with the same inputs (the
+plan, the device and the sha256 of the artifacts the run goes through) is kept, so an
+interrupted run goes on where it stopped, and a new depth network or label prior remakes every
+user.
 
 Users the depth network was trained on are refused (no fit may see them,
 :func:`~handctl.fitting.inputs.check_training_subject`).
@@ -47,6 +49,9 @@ FINISHED_FILE = "fit-data.json"
 _FOLDER_ENTRIES = frozenset(
     {"sessions", "subjects", "report", "demo.json", "test.track.npz", "test.inputs.npz"}
 )
+# What the fits read (handctl.fitting.inputs): the rest is removed once the folder is made.
+_TEST_TAKE = "test.mcap"
+_UNREAD = ("report",)
 _RANGE = re.compile(r"^(?P<prefix>[A-Za-z][\w-]*?-)(?P<a>\d+)\.\.(?:(?P=prefix))?(?P<b>\d+)$")
 
 Progress = Callable[[str, float, float], None]
@@ -141,6 +146,17 @@ def _clear(folder: Path) -> None:
         shutil.rmtree(path) if path.is_dir() else path.unlink()
 
 
+def _remove_unread(folder: Path) -> None:
+    """Remove from a made user folder what no fit reads: the report and every take but the
+    test take."""
+    for name in _UNREAD:
+        path = folder / name
+        shutil.rmtree(path) if path.is_dir() else path.unlink(missing_ok=True)
+    for path in (folder / "sessions").iterdir():
+        if path.name != _TEST_TAKE:
+            shutil.rmtree(path) if path.is_dir() else path.unlink()
+
+
 def make_user_data(
     user: str,
     out: Path,
@@ -192,8 +208,9 @@ def make_user_data(
         progress=lambda: contextlib.nullcontext(update),
     )
     update("depth track of the test take", 0.0, 1.0)
-    load_track(folder / "sessions" / "test.mcap", folder / "test.track.npz")
+    load_track(folder / "sessions" / _TEST_TAKE, folder / "test.track.npz")
     update("depth track of the test take", 1.0, 1.0)
+    _remove_unread(folder)
     doc = {"inputs": inputs, "created_utc": utc_now()}
     atomic_write_text(folder / FINISHED_FILE, json.dumps(doc, indent=2) + "\n")
     return UserData(user, folder, "made", time.perf_counter() - t0)

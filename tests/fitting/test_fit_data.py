@@ -45,8 +45,11 @@ def fake_demo(monkeypatch: pytest.MonkeyPatch) -> list[str]:
             raise CalibrationError("demo, calibration: the N-pose filter did not converge")
         calls.append(subject)
         (out / "sessions").mkdir(parents=True)
-        (out / "sessions" / "test.mcap").write_bytes(b"take")
+        for take in ("calibration", "apriltag", "test"):
+            (out / "sessions" / f"{take}.mcap").write_bytes(b"take")
         (out / "subjects" / subject).mkdir(parents=True)
+        (out / "report").mkdir()
+        (out / "report" / "index.html").write_text("<html></html>")
         (out / "demo.json").write_text(json.dumps({"subject": subject}))
 
     def load_track(take: Path, cached: Path) -> None:
@@ -65,6 +68,16 @@ def test_users_done_with_the_same_inputs_are_kept(
     rows = fit_data.make_data(users, tmp_path, quick=True)
     assert [r.status for r in rows] == ["made", "made"] and fake_demo == users
     assert all((tmp_path / u / fit_data.FINISHED_FILE).is_file() for u in users)
+    # What no fit reads is gone: the report and the calibration takes.
+    folder = tmp_path / users[0]
+    assert sorted(p.name for p in folder.iterdir()) == [
+        "demo.json",
+        fit_data.FINISHED_FILE,
+        "sessions",
+        "subjects",
+        "test.track.npz",
+    ]
+    assert [p.name for p in (folder / "sessions").iterdir()] == ["test.mcap"]
     again = fit_data.make_data(users, tmp_path, quick=True)
     assert [r.status for r in again] == ["kept", "kept"] and fake_demo == users
     # The full plan is another input: every user is made again.
