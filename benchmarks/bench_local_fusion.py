@@ -65,6 +65,7 @@ Run: ``python benchmarks/bench_local_fusion.py [--frames N]
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -99,6 +100,7 @@ from handctl.fusion.local import (
     fuse_local,
     fuse_local_batch,
 )
+from handctl.fusion.merges import AlphaMerge
 
 FRAME_BUDGET_MS = 1.0
 GLOVE_SHRINK = 0.35
@@ -153,7 +155,7 @@ def speed(n: int, shape: HandShape, seed: int = 0, repeats: int = 5) -> dict[str
     """Median ms per frame of the batch and the frame-by-frame paths (with the engine's default
     merge, the learned one); they must agree."""
     f = _speed_frames(n, shape, seed)
-    prm = LocalFusionParams(error_model=load_learned_merge())
+    prm = LocalFusionParams(merge=load_learned_merge())
     batch_s = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -261,11 +263,13 @@ def _variants(glove: np.ndarray, shape: HandShape, track: Any, truth: np.ndarray
     out: dict[str, Any] = {}
     for finger in ("glove", "alpha"):
         for how in ("min", "mean", "product"):
-            prm = LocalFusionParams(angle_alpha=how, ambiguous_finger=finger)  # type: ignore[arg-type]
+            rule = AlphaMerge(alpha_reduction=how, ambiguous_finger=finger)  # type: ignore[arg-type]
+            prm = LocalFusionParams(merge=rule)
             out[f"ambiguous_finger={finger},angle_alpha={how}"] = score(prm)
         # The shipped error model was fitted on side-tuned gloves, not on this stand-in's error
         # structure: a check that it does no harm here, not a measure of its gain.
-        prm = LocalFusionParams(ambiguous_finger=finger, error_model=load_error_model())  # type: ignore[arg-type]
+        model = dataclasses.replace(load_error_model(), ambiguous_finger=finger)  # type: ignore[arg-type]
+        prm = LocalFusionParams(merge=model)
         out[f"ambiguous_finger={finger},error_model=shipped"] = score(prm)
     return out
 
@@ -359,10 +363,10 @@ def demo_accuracy(
     rows = []
     for folder in folders:
         inp = demo_inputs(folder, cache, learned)
-        with_learned = fuse(inp, LocalFusionParams(error_model=learned))
+        with_learned = fuse(inp, LocalFusionParams(merge=learned))
         learned_angles = through_time(inp, with_learned, learned.temporal)
         # The error model and the α rule were the merges of the glove as it comes.
-        with_model = fuse(inp, LocalFusionParams(error_model=model), "glove_raw")
+        with_model = fuse(inp, LocalFusionParams(merge=model), "glove_raw")
         alpha_rule = fuse(inp, LocalFusionParams(), "glove_raw")
         merged_mode = alpha_rule.hand_mode == "merged"
         # A bound: per frame and angle whichever source is nearer the truth.

@@ -394,8 +394,7 @@ def _fusion(
     result["local"]["merge"] = config.merge
     if job.merge_check is not None:
         result["local"]["merge_check"] = dict(job.merge_check)
-    em = setup.params.local.error_model
-    temporal = getattr(em, "temporal", None)
+    temporal = setup.params.local.merge.temporal
     result["local"]["temporal"] = None if temporal is None else temporal.to_dict()
     return result
 

@@ -21,6 +21,7 @@ from handctl.errors import ConfigError
 from handctl.fitting.inputs import common_artifacts, fuse, training_inputs
 from handctl.fusion.error_model import fit_error_model
 from handctl.fusion.local import LocalFusionParams, angle_alpha
+from handctl.fusion.merges import AlphaMerge
 from handctl.provenance import require_clean_tree, write_manifest
 
 __all__ = ["fit_error_model_from_folders"]
@@ -68,7 +69,9 @@ def fit_error_model_from_folders(
     reduction = "mean"
     for inp in inputs:
         # Ambiguous fingers are fitted by their α too, so that every bin has frames.
-        fused = fuse(inp, LocalFusionParams(ambiguous_finger="alpha"), "glove_raw")
+        fused = fuse(
+            inp, LocalFusionParams(merge=AlphaMerge(ambiguous_finger="alpha")), "glove_raw"
+        )
         m = fused.hand_mode == "merged"
         track = inp["track"]
         a = np.where(np.isfinite(track.joints_Sc).all(axis=-1), track.alpha, 0.0)[m]

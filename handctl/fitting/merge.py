@@ -107,7 +107,7 @@ def fit_learned(
     glove, depth, ref, alpha, chain = [], [], [], [], []
     for inp, r in zip(inputs, rows, strict=True):
         recal = {**inp, "glove": stage.recalibrate_glove(inp["glove_raw"])}
-        fused = fuse(recal, LocalFusionParams(error_model=stage))
+        fused = fuse(recal, LocalFusionParams(merge=stage))
         m = (fused.hand_mode == "merged") & r
         glove.append(recal["glove"][m])
         depth.append(fused.depth_angles[m])
@@ -133,7 +133,7 @@ def merged_accuracy(
     merged frame by frame; with ``temporal`` also ``merged_temporal``, the merge through that
     temporal stage over the whole take (scored on ``rows``). ``{metric: {series: value}}``."""
     recal = {**inp, "glove": learned.recalibrate_glove(inp["glove_raw"])}
-    fused = fuse(recal, LocalFusionParams(error_model=learned))
+    fused = fuse(recal, LocalFusionParams(merge=learned))
     series = {"glove_raw": inp["glove_raw"], "glove": recal["glove"], "merged": fused.angles}
     if temporal is not None:
         series["merged_temporal"] = through_time(recal, fused, temporal)
@@ -268,7 +268,7 @@ def select_settings(
             learned, _, _ = fit_learned(inputs, rows, *ridges, mean_weight=weight)
             for i in check_users:
                 inp = {**inputs[i], "glove": learned.recalibrate_glove(inputs[i]["glove_raw"])}
-                fused = fuse(inp, LocalFusionParams(error_model=learned))
+                fused = fuse(inp, LocalFusionParams(merge=learned))
                 takes.append((inp, fused, angle_accuracy(inp["glove"], inp["truth"])))
         users = np.inf
         for smoothing, tau, gain in temporal_grid:

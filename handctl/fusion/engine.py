@@ -79,7 +79,6 @@ from handctl.fusion.global_ekf import (
     ImuReading,
     ImuReadings,
 )
-from handctl.fusion.learned_merge import LearnedMerge
 from handctl.fusion.local import LocalFusionParams, fuse_local, local_params_for
 from handctl.fusion.temporal import TemporalMerge
 from handctl.geometry import matrix_from_quaternion
@@ -387,12 +386,8 @@ class FusionEngine:
         self._ekf: GlobalEkf | None = None
         self._imu_latest: dict[str, ImuReading] = {}
         self._glove_prev: tuple[int, FloatArray] | None = None
-        em = p.local.error_model
-        self._temporal = (
-            TemporalMerge(em.temporal)
-            if isinstance(em, LearnedMerge) and em.temporal is not None
-            else None
-        )
+        temporal = p.local.merge.temporal
+        self._temporal = None if temporal is None else TemporalMerge(temporal)
         self._waiting: list[_Frame] = []  # fused into the EKF, waiting for the next glove reading
         self._last_t_ns: int | None = None
         self._counts = {"imu": 0, "glove": 0, "camera": 0, "ignored": 0}

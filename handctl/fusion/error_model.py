@@ -38,7 +38,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -124,6 +124,10 @@ class AngleErrorModel:
         glove_bias``) from their difference.
     provenance : dict
         Where the statistics come from (subjects, takes, objective, revision).
+    ambiguous_finger : {"glove", "alpha"}
+        The rule for a finger the confidence rules mark ambiguous
+        (:class:`~handctl.fusion.merges.Merge`; not stored in the file: ``"glove"``, the
+        paper's, unless set).
     """
 
     alpha_edges: FloatArray
@@ -137,6 +141,10 @@ class AngleErrorModel:
     weight: FloatArray
     use_bias: bool = False
     provenance: Mapping[str, Any] = field(default_factory=dict)
+    ambiguous_finger: Literal["glove", "alpha"] = "glove"
+    # The Merge protocol (handctl.fusion.merges): no chain features, no memory across frames.
+    uses_chain: ClassVar[bool] = False
+    temporal: ClassVar[None] = None
 
     def __post_init__(self) -> None:
         edges = np.asarray(self.alpha_edges, dtype=np.float64)
@@ -170,6 +178,10 @@ class AngleErrorModel:
         if self.alpha_reduction not in ("min", "mean", "product"):
             raise ShapeError(
                 f"alpha_reduction must be 'min', 'mean' or 'product', got {self.alpha_reduction!r}"
+            )
+        if self.ambiguous_finger not in ("glove", "alpha"):
+            raise ShapeError(
+                f"ambiguous_finger must be 'glove' or 'alpha', got {self.ambiguous_finger!r}"
             )
         if np.any((self.weight < 0.0) | (self.weight > 1.0)):
             raise ShapeError("weight must lie in [0, 1]")
@@ -211,9 +223,13 @@ class AngleErrorModel:
         return ys[cols, i - 1] + t * (ys[cols, i] - ys[cols, i - 1])
 
     def merge(
-        self, glove: ArrayLike, depth: ArrayLike, alpha_angle: ArrayLike
+        self,
+        glove: ArrayLike,
+        depth: ArrayLike,
+        alpha_angle: ArrayLike,
+        chain: ArrayLike | None = None,
     ) -> tuple[FloatArray, FloatArray]:
-        """Merged angles and the depth weights used.
+        """Merged angles and the depth weights used (``chain`` is not read).
 
         Parameters
         ----------
@@ -245,6 +261,10 @@ class AngleErrorModel:
             rows = np.arange(N_ANGLES)
             diff = diff - (self.depth_bias[rows, b] - self.glove_bias[rows, b])
         return g + w * diff, w
+
+    def glove_input(self, model: Any) -> Any:
+        """``model`` itself (the error model takes the glove as it comes)."""
+        return model
 
     def _bin(self, alpha_angle: ArrayLike) -> np.ndarray:
         a = np.asarray(alpha_angle, dtype=np.float64)

@@ -71,7 +71,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -251,6 +251,8 @@ class LearnedMerge:
     ambiguous_finger: Literal["glove", "alpha"] = "glove"
     provenance: Mapping[str, Any] = field(default_factory=dict)
     temporal: TemporalMergeParams | None = None
+    # The Merge protocol (handctl.fusion.merges): merge() reads the chain features.
+    uses_chain: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
         for name, want in (
@@ -279,6 +281,11 @@ class LearnedMerge:
                 f"temporal must be TemporalMergeParams or None, got {type(self.temporal).__name__}"
             )
 
+    def glove_input(self, model: Any) -> Any:
+        """``model`` wrapped in a :class:`RecalibratedGlove` when this merge was fitted on its
+        kind (:attr:`glove_kinds`), else ``model`` itself."""
+        return RecalibratedGlove(model, self) if RecalibratedGlove.applies(model, self) else model
+
     def recalibrate_glove(self, glove: ArrayLike) -> FloatArray:
         """Recalibrated glove angles; rows with a non-finite angle stay as they are.
 
@@ -299,7 +306,11 @@ class LearnedMerge:
         return out.reshape(g.shape)
 
     def merge(
-        self, glove: ArrayLike, depth: ArrayLike, alpha_angle: ArrayLike, chain: ArrayLike
+        self,
+        glove: ArrayLike,
+        depth: ArrayLike,
+        alpha_angle: ArrayLike,
+        chain: ArrayLike | None = None,
     ) -> tuple[FloatArray, FloatArray]:
         """Merged angles, and each angle's effective depth weight.
 
@@ -312,7 +323,7 @@ class LearnedMerge:
         alpha_angle : array_like, shape (N, 21)
             Per-angle confidence in [0, 1].
         chain : array_like, shape (N, 45)
-            :func:`chain_disagreement` of the same frames.
+            :func:`chain_disagreement` of the same frames (required).
 
         Returns
         -------
@@ -322,6 +333,8 @@ class LearnedMerge:
             clipped to [0, 1]: the correction over the disagreement (0 where they agree to
             1e-6 rad or the angle has no confidence).
         """
+        if chain is None:
+            raise ShapeError("a learned merge needs the chain features (chain_disagreement)")
         g = check_shape(glove, (N_ANGLES,), "glove")
         a = np.asarray(alpha_angle, dtype=np.float64)
         corr = _features(g, depth, a, chain) @ self.merge_weights

@@ -29,23 +29,24 @@ finger and hand ambiguity of Sec. 4.1), the glove pose (21 angles) and the subje
    ``w`` the α "of the joints that angle depends on": a flexion at joint k depends on joints
    k-1, k, k+1 of its chain (the base flexion and the thumb's CMC abduction on base and j1), a
    long finger's abduction and the thumb's axial rotation on the whole chain; ``w`` is the
-   smallest of those α by default (``LocalFusionParams.angle_alpha``: ``"min"``, ``"mean"`` or
-   ``"product"``), since one bad joint spoils the angle whatever the others are.
-   With ``LocalFusionParams(error_model=...)`` (:mod:`handctl.fusion.error_model`) ``w`` is
-   instead the minimum-variance weight of the two sources' per-angle error statistics at the
-   angle's α (fitted on training subjects), 0 at α = 0: the paper's α rule trusts a confident
-   depth angle fully even where it is worse than the glove's. With
-   ``LocalFusionParams(error_model=LearnedMerge)`` (:mod:`handctl.fusion.learned_merge`, the
-   engine's default) each angle is the glove's plus a linear correction from the whole hand's
-   confidence-gated disagreement (the angles', and the depth finger joints' offsets against the
-   glove's relative to their bases, measured in the merged hand frame), fitted on training
-   subjects; 0 at α = 0 as well.
+   smallest of those α by default (the merge's ``alpha_reduction``: ``"min"``, ``"mean"`` or
+   ``"product"``), since one bad joint spoils the angle whatever the others are: the paper's α
+   rule, ``LocalFusionParams(merge=AlphaMerge())`` (:mod:`handctl.fusion.merges`, which holds
+   the merges and their names). With ``merge=AngleErrorModel`` (:mod:`handctl.fusion.error_model`)
+   ``w`` is instead the minimum-variance weight of the two sources' per-angle error statistics
+   at the angle's α (fitted on training subjects), 0 at α = 0: the paper's α rule trusts a
+   confident depth angle fully even where it is worse than the glove's. With
+   ``merge=LearnedMerge`` (:mod:`handctl.fusion.learned_merge`, the engine's default) each angle
+   is the glove's plus a linear correction from the whole hand's confidence-gated disagreement
+   (the angles', and the depth finger joints' offsets against the glove's relative to their
+   bases, measured in the merged hand frame), fitted on training subjects; 0 at α = 0 as well.
 5. **Ambiguity.** An ambiguous finger takes the glove angles and the aligned glove base (α = 0 on
    all its joints); an ambiguous hand, a frame without a depth pose, or one with fewer than three
    usable alignment nodes takes the glove pose whole, placed at the fallback pose if one is given
-   (the last known or predicted hand pose), else left in ``H``. With
-   ``LocalFusionParams(ambiguous_finger="alpha")``, or a learned merge fitted that way (the
-   shipped one), the finger flags are ignored and such a finger is merged by its α.
+   (the last known or predicted hand pose), else left in ``H``. With a merge whose
+   ``ambiguous_finger`` is ``"alpha"`` (``AlphaMerge(ambiguous_finger="alpha")``, or a learned
+   merge fitted that way: the shipped one), the finger flags are ignored and such a finger is
+   merged by its α.
 6. **Rebuild.** The output joints are forward kinematics of the merged angles on the merged base
    joints: each chain hangs from its merged base with the subject's bone lengths, so every long
    finger lies in one plane containing the hand's dorsal axis (the collinearity of Fig. 6) and
@@ -62,7 +63,8 @@ is one frame. :func:`angle_accuracy` gives the accuracy figures of the paper's T
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+import warnings
+from dataclasses import InitVar, dataclass, field, replace
 from typing import Literal
 
 import numpy as np
@@ -84,14 +86,9 @@ from handctl.body.hand import (
     hand_frame_from_joints,
     inverse_kinematics,
 )
-from handctl.errors import ConfigError, ShapeError
-from handctl.fusion.error_model import AngleErrorModel, load_error_model
-from handctl.fusion.learned_merge import (
-    N_CHAIN_FEATURES,
-    LearnedMerge,
-    chain_disagreement,
-    load_learned_merge,
-)
+from handctl.errors import ShapeError
+from handctl.fusion.learned_merge import N_CHAIN_FEATURES, chain_disagreement
+from handctl.fusion.merges import AlphaMerge, Merge, merge_for
 from handctl.geometry.alignment import kabsch
 from handctl.geometry.checks import FloatArray, check_rotation_matrix, check_shape
 from handctl.geometry.rotations import wrap_angle
@@ -106,7 +103,6 @@ from handctl.perception.confidence import (
 __all__ = [
     "ANGLE_DEPENDENCIES",
     "HAND_MODES",
-    "MERGES",
     "SOURCES",
     "LocalFusionBatch",
     "LocalFusionParams",
@@ -166,47 +162,38 @@ class LocalFusionParams:
     alignment_weight_floor : float
         Kabsch weight of an alignment node with α = 0, in (0, 1]; 1 gives the paper's
         unweighted alignment.
-    angle_alpha : {"min", "mean", "product"}
-        How the α of the joints an angle depends on become the angle's weight.
-    ambiguous_finger : {"glove", "alpha"}
-        ``"glove"`` (the paper): an ambiguous finger takes the glove's angles and base joint.
-        ``"alpha"``: the finger flags are ignored and the finger is merged by its α like any
-        other (its α is low anyway); for depth networks whose low-α joints are still better
-        than the glove (see the benchmark).
-    error_model : AngleErrorModel or LearnedMerge, optional
-        Merge the angles by this table's minimum-variance weights
-        (:meth:`~handctl.fusion.error_model.AngleErrorModel.merge`) or by the learned linear
-        correction (:meth:`~handctl.fusion.learned_merge.LearnedMerge.merge`) instead of by α;
-        ``angle_alpha`` is then the model's own ``alpha_reduction`` (and, for a learned merge,
-        ``ambiguous_finger`` its own ``ambiguous_finger``). None: the paper's α rule.
-        :func:`~handctl.fusion.learned_merge.load_learned_merge` and
-        :func:`~handctl.fusion.error_model.load_error_model` give the shipped ones.
+    merge : Merge
+        How each angle is merged (:mod:`handctl.fusion.merges`): the paper's α rule
+        (:class:`~handctl.fusion.merges.AlphaMerge`, the default here), the per-angle
+        :class:`~handctl.fusion.error_model.AngleErrorModel` or a
+        :class:`~handctl.fusion.learned_merge.LearnedMerge` (the engine's default);
+        :func:`~handctl.fusion.merges.merge_for` gives them by name. The merge also says how
+        per-joint α become per-angle α and what an ambiguous finger gets.
+    error_model : Merge, optional
+        The name of ``merge`` up to release 0.1.0, read for one more release (with a
+        DeprecationWarning); not kept as an attribute.
     """
 
     alignment_weight_floor: float = 0.05
-    angle_alpha: Literal["min", "mean", "product"] = "min"
-    ambiguous_finger: Literal["glove", "alpha"] = "glove"
-    error_model: AngleErrorModel | LearnedMerge | None = None
+    merge: Merge = field(default_factory=AlphaMerge)
+    error_model: InitVar[Merge | None] = None
 
-    def __post_init__(self) -> None:
-        if self.error_model is not None and not isinstance(
-            self.error_model, AngleErrorModel | LearnedMerge
-        ):
+    def __post_init__(self, error_model: Merge | None) -> None:
+        if error_model is not None:
+            warnings.warn(
+                "LocalFusionParams(error_model=...) is now LocalFusionParams(merge=...)",
+                DeprecationWarning,
+                stacklevel=3,
+            )
+            object.__setattr__(self, "merge", error_model)
+        if not isinstance(self.merge, Merge):
             raise ShapeError(
-                "error_model must be an AngleErrorModel or a LearnedMerge, got "
-                f"{type(self.error_model).__name__}"
+                "merge must be a Merge (AlphaMerge, AngleErrorModel, LearnedMerge), got "
+                f"{type(self.merge).__name__}"
             )
         if not 0.0 < self.alignment_weight_floor <= 1.0:
             raise ShapeError(
                 f"alignment_weight_floor must lie in (0, 1], got {self.alignment_weight_floor}"
-            )
-        if self.angle_alpha not in ("min", "mean", "product"):
-            raise ShapeError(
-                f"angle_alpha must be 'min', 'mean' or 'product', got {self.angle_alpha!r}"
-            )
-        if self.ambiguous_finger not in ("glove", "alpha"):
-            raise ShapeError(
-                f"ambiguous_finger must be 'glove' or 'alpha', got {self.ambiguous_finger!r}"
             )
 
 
@@ -329,38 +316,17 @@ class LocalFusionBatch:
         )
 
 
-MERGES: tuple[str, ...] = ("learned", "error-model", "alpha")
-"""Names :func:`local_params_for` knows (besides the path of a learned-merge file)."""
-
-
 def local_params_for(merge: str) -> LocalFusionParams:
-    """The local fusion settings for a merge named on the command line or in a config.
-
-    Parameters
-    ----------
-    merge : str
-        ``"learned"`` (the engine's default: the shipped :class:`LearnedMerge`, glove
-        recalibration and temporal stage included), ``"error-model"`` (the shipped per-angle
-        :class:`~handctl.fusion.error_model.AngleErrorModel`), ``"alpha"`` (the paper's Eq. 8
-        rule, nothing fitted) or the path of a learned-merge ``.json`` (e.g. one fitted on your
-        own rig's takes with ``handctl fit merge``).
+    """The local fusion settings for a merge named on the command line or in a config
+    (:func:`~handctl.fusion.merges.merge_for`: ``learned``, ``error-model``, ``alpha`` or the
+    path of a learned-merge ``.json``).
 
     Raises
     ------
     ConfigError
         Another name, or a file that cannot be read as a learned merge.
     """
-    if merge == "learned":
-        return LocalFusionParams(error_model=load_learned_merge())
-    if merge == "error-model":
-        return LocalFusionParams(error_model=load_error_model())
-    if merge == "alpha":
-        return LocalFusionParams()
-    if merge.endswith(".json"):
-        return LocalFusionParams(error_model=load_learned_merge(merge))
-    raise ConfigError(
-        f"merge must be one of {', '.join(MERGES)} or a learned-merge .json file, got {merge!r}"
-    )
+    return LocalFusionParams(merge=merge_for(merge))
 
 
 def angle_alpha(alpha: ArrayLike, how: Literal["min", "mean", "product"] = "min") -> FloatArray:
@@ -526,13 +492,7 @@ def fuse_local_batch(
             else _bool_rows(hand_ambiguous, n, None, "hand_ambiguous")
         )
         ok = np.ones(n, dtype=bool) if found is None else _bool_rows(found, n, None, "found")
-        # A learned merge brings the finger rule it was fitted with.
-        finger_rule = (
-            prm.error_model.ambiguous_finger
-            if isinstance(prm.error_model, LearnedMerge)
-            else prm.ambiguous_finger
-        )
-        if finger_rule == "glove":
+        if prm.merge.ambiguous_finger == "glove":
             # An ambiguous finger is the glove's, base joint included.
             a = np.where(fa[:, _FINGER_OF_JOINT] & (_FINGER_OF_JOINT >= 0), 0.0, a)
         usable = finite[:, list(ALIGNMENT_NODES)]
@@ -582,19 +542,13 @@ def fuse_local_batch(
         d_ik[:, ns, :] = nodes[:, ns, :]
         th_d = inverse_kinematics(d_ik, shape)
 
-        em = prm.error_model
-        if em is None:
-            a_ang = angle_alpha(a_m, prm.angle_alpha)
-            w_ang = a_ang
-            th = g[idx] + w_ang * wrap_angle(th_d - g[idx])
-        elif isinstance(em, LearnedMerge):
-            a_ang = angle_alpha(a_m, em.alpha_reduction)
+        a_ang = angle_alpha(a_m, prm.merge.alpha_reduction)
+        if prm.merge.uses_chain:
             d_H = (d_ik - p_m[:, None, :]) @ R_m
             chain[idx] = chain_disagreement(d_H, fk_m, a_m)
-            th, w_ang = em.merge(g[idx], th_d, a_ang, chain[idx])
-        else:
-            a_ang = angle_alpha(a_m, em.alpha_reduction)
-            th, w_ang = em.merge(g[idx], th_d, a_ang)
+        th, w_ang = prm.merge.merge(
+            g[idx], th_d, a_ang, chain[idx] if prm.merge.uses_chain else None
+        )
         depth_alpha[idx] = a_ang
         fk_merged = forward_kinematics(th, shape)
         angles[idx] = th

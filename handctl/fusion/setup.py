@@ -45,7 +45,6 @@ import numpy as np
 from handctl.errors import CalibrationError, ConfigError, HandctlError
 from handctl.fusion.engine import FusionParams, FusionSetup
 from handctl.fusion.global_ekf import BodyCalibration, EkfNoise
-from handctl.fusion.learned_merge import LearnedMerge, RecalibratedGlove
 
 if TYPE_CHECKING:
     from handctl.calibration.profile import CalibrationProfile
@@ -358,9 +357,9 @@ def _assemble(
             raise ConfigError(f"no glove model for fusion: {exc}") from None
 
     prm = FusionParams() if params is None else params
-    learned = prm.local.error_model
-    if isinstance(learned, LearnedMerge) and RecalibratedGlove.applies(glove, learned):
-        glove = RecalibratedGlove(glove, learned)
+    merged_glove = prm.local.merge.glove_input(glove)
+    if merged_glove is not glove:
+        glove = merged_glove
         glove_src += ", recalibrated (learned merge)"
     if lag_s is not None and math.isfinite(lag_s) and 0 <= prm.latencies.imu_s + lag_s < 1:
         latencies = replace(prm.latencies, camera_s=prm.latencies.imu_s + lag_s)

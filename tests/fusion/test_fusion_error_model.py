@@ -232,7 +232,7 @@ def test_model_fusion_keeps_the_alpha_zero_and_ambiguity_limits(which: str) -> N
         if which == "error_model"
         else dataclasses.replace(load_learned_merge(), ambiguous_finger="glove")
     )
-    params = LocalFusionParams(error_model=model)
+    params = LocalFusionParams(merge=model)
     zero = fuse_local(
         glove,
         shape,
@@ -280,15 +280,11 @@ def test_error_model_fusion_uses_the_table_weight_at_full_confidence() -> None:
     }
     paper = fuse_local(glove, shape, **kw)
     # A table that trusts depth fully reproduces the paper's α = 1 limit (the depth angles).
-    full = fuse_local(
-        glove, shape, params=LocalFusionParams(error_model=_trusting_model(1.0)), **kw
-    )
+    full = fuse_local(glove, shape, params=LocalFusionParams(merge=_trusting_model(1.0)), **kw)
     np.testing.assert_allclose(full.angles, paper.angles, atol=1e-12)
     np.testing.assert_allclose(full.angles, inverse_kinematics(depth, shape), atol=1e-6)
     # A table weight of 0.3: the merged angle sits 30 % of the way from glove to depth.
-    part = fuse_local(
-        glove, shape, params=LocalFusionParams(error_model=_trusting_model(0.3)), **kw
-    )
+    part = fuse_local(glove, shape, params=LocalFusionParams(merge=_trusting_model(0.3)), **kw)
     np.testing.assert_allclose(part.alpha_used, 0.3)
     np.testing.assert_allclose(part.angles, glove + 0.3 * (paper.angles - glove), atol=1e-9)
 
@@ -336,7 +332,8 @@ def test_bad_input_raises_shape_or_config_error(tmp_path: Path) -> None:
         lambda: AngleErrorModel(**{**_fields(model), "weight": model.weight * 2.0}),
         lambda: AngleErrorModel(**{**_fields(model), "cov": model.cov[:5]}),
         lambda: AngleErrorModel(**{**_fields(model), "alpha_reduction": "max"}),
-        lambda: LocalFusionParams(error_model="table"),  # type: ignore[arg-type]
+        lambda: LocalFusionParams(merge="table"),  # type: ignore[arg-type]
+        lambda: dataclasses.replace(model, ambiguous_finger="depth"),  # type: ignore[arg-type]
     ]
     for case in cases:
         with pytest.raises(ShapeError):

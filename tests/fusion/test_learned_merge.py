@@ -33,6 +33,7 @@ from handctl.fusion.learned_merge import (
     merge_features,
 )
 from handctl.fusion.local import LocalFusionParams, fuse_local_batch, local_params_for
+from handctl.fusion.merges import AlphaMerge
 from handctl.fusion.setup import build_live_setup
 
 NO_FINGER = np.zeros(5, dtype=bool)
@@ -200,7 +201,7 @@ def test_local_fusion_hands_the_merge_the_chain_offsets_in_the_hand_frame() -> N
         finger_ambiguous=np.zeros((2, 5), dtype=bool),
         hand_ambiguous=np.zeros(2, dtype=bool),
         params=LocalFusionParams(
-            error_model=LearnedMerge(np.zeros((N_ANGLES + 1, N_ANGLES)), ZERO_MERGE)
+            merge=LearnedMerge(np.zeros((N_ANGLES + 1, N_ANGLES)), ZERO_MERGE)
         ),
     )
     c = fused.chain_disagreement.reshape(2, 5, 3, 3)
@@ -278,11 +279,11 @@ class _Depth:
 
 
 def test_local_params_for_names_the_merges_and_reads_a_fitted_file(tmp_path: Path) -> None:
-    assert isinstance(local_params_for("learned").error_model, LearnedMerge)
-    assert isinstance(local_params_for("error-model").error_model, AngleErrorModel)
-    assert local_params_for("alpha").error_model is None
+    assert isinstance(local_params_for("learned").merge, LearnedMerge)
+    assert isinstance(local_params_for("error-model").merge, AngleErrorModel)
+    assert local_params_for("alpha").merge == AlphaMerge()
     mine = _fitted(2)
-    own = local_params_for(str(mine.save(tmp_path / "mine.json"))).error_model
+    own = local_params_for(str(mine.save(tmp_path / "mine.json"))).merge
     assert isinstance(own, LearnedMerge)
     np.testing.assert_allclose(own.merge_weights, mine.merge_weights, atol=1e-6)
     with pytest.raises(ConfigError, match="merge must be one of"):
@@ -318,8 +319,12 @@ def test_round_trip_bad_files_and_the_shipped_merge(tmp_path: Path) -> None:
         load_learned_merge(tmp_path / "broken.json")
     with pytest.raises(ShapeError, match="more"):
         fit_glove_recalibration(np.zeros((10, N_ANGLES)), np.zeros((10, N_ANGLES)))
-    with pytest.raises(ShapeError, match="error_model"):
-        LocalFusionParams(error_model="learned")  # type: ignore[arg-type]
+    with pytest.raises(ShapeError, match="merge must be a Merge"):
+        LocalFusionParams(merge="learned")  # type: ignore[arg-type]
+    # The field's name up to 0.1.0 is read for one more release, with a warning.
+    shipped = load_learned_merge()
+    with pytest.warns(DeprecationWarning, match="merge="):
+        assert LocalFusionParams(error_model=shipped).merge is shipped
 
 
 def test_the_merge_brings_the_ambiguous_finger_rule_it_was_fitted_with(tmp_path: Path) -> None:
@@ -355,8 +360,7 @@ def test_the_merge_brings_the_ambiguous_finger_rule_it_was_fitted_with(tmp_path:
             alpha=alpha,
             finger_ambiguous=finger_amb,
             hand_ambiguous=np.zeros(1, dtype=bool),
-            # The params' own rule is overridden by the merge's.
-            params=LocalFusionParams(ambiguous_finger="glove", error_model=merge),
+            params=LocalFusionParams(merge=merge),
         )
         weights[rule] = fused.alpha_used[0, pip]
         if rule == "alpha":

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import dataclasses
+from typing import Any, ClassVar
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -30,6 +33,7 @@ from handctl.fusion.local import (
     fuse_local,
     fuse_local_batch,
 )
+from handctl.fusion.merges import AlphaMerge, Merge, merge_for
 from handctl.sim.motion import Phase, make_motion
 from handctl.sim.subject import Subject
 
@@ -223,11 +227,63 @@ def test_ambiguous_finger_can_be_merged_by_alpha_instead() -> None:
         alpha=alpha,
         finger_ambiguous=amb,
         hand_ambiguous=False,
-        params=LocalFusionParams(ambiguous_finger="alpha"),
+        params=LocalFusionParams(merge=AlphaMerge(ambiguous_finger="alpha")),
     )
     is_index = np.array([n.startswith("index") for n in ANGLE_INDEX])
     np.testing.assert_allclose(out.angles[is_index], depth_angles[is_index] + 0.1, atol=1e-9)
     assert out.source[1] == "merged"
+
+
+@dataclasses.dataclass(frozen=True)
+class _HalfWay:
+    """A merge of a user's own making: every angle half-way, whatever the α (for the test
+    that the fusion asks a merge only what the Merge protocol names)."""
+
+    alpha_reduction: str = "min"
+    ambiguous_finger: str = "glove"
+    uses_chain: ClassVar[bool] = False
+    temporal: None = None
+
+    def merge(self, glove, depth, alpha_angle, chain=None):  # type: ignore[no-untyped-def]
+        assert chain is None
+        return glove + 0.5 * (depth - glove), np.full(np.shape(glove), 0.5)
+
+    def glove_input(self, model: Any) -> Any:
+        return model
+
+
+def test_any_merge_of_the_protocol_is_used_as_it_says() -> None:
+    rng = np.random.default_rng(56)
+    shape = _shape()
+    R, p = _pose(56)
+    depth_angles = _moderate_angles(rng)
+    glove = depth_angles + 0.2
+    joints = _place(depth_angles, shape, R, p)
+    assert all(isinstance(merge_for(n), Merge) for n in ("alpha", "error-model", "learned"))
+    assert isinstance(_HalfWay(), Merge) and not isinstance(object(), Merge)
+    out = fuse_local(
+        glove,
+        shape,
+        joints_Sc=joints,
+        alpha=np.full(N_JOINTS, 0.3),
+        finger_ambiguous=NO_FINGER,
+        hand_ambiguous=False,
+        params=LocalFusionParams(merge=_HalfWay()),
+    )
+    np.testing.assert_allclose(out.angles, depth_angles + 0.1, atol=1e-9)
+    assert np.all(out.alpha_used == 0.5)
+    # The α rule through the protocol: α 0.3 everywhere moves every angle 0.3 of the way.
+    rule = fuse_local(
+        glove,
+        shape,
+        joints_Sc=joints,
+        alpha=np.full(N_JOINTS, 0.3),
+        finger_ambiguous=NO_FINGER,
+        hand_ambiguous=False,
+    )
+    np.testing.assert_allclose(rule.angles, glove - 0.3 * 0.2, atol=1e-9)
+    with pytest.raises(ShapeError, match="chain features"):
+        merge_for("learned").merge(glove[None], depth_angles[None], np.ones((1, N_ANGLES)))
 
 
 def test_ambiguity_flags_default_to_the_paper_rules() -> None:
@@ -400,8 +456,8 @@ def test_bad_inputs_raise_shape_error() -> None:
             g[None], shape, found=np.ones(2, bool), joints_Sc=j[None], alpha=a[None]
         ),
         lambda: LocalFusionParams(alignment_weight_floor=0.0),
-        lambda: LocalFusionParams(angle_alpha="max"),  # type: ignore[arg-type]
-        lambda: LocalFusionParams(ambiguous_finger="depth"),  # type: ignore[arg-type]
+        lambda: AlphaMerge(alpha_reduction="max"),  # type: ignore[arg-type]
+        lambda: AlphaMerge(ambiguous_finger="depth"),  # type: ignore[arg-type]
         lambda: angle_accuracy(np.zeros((3, N_ANGLES)), np.zeros((4, N_ANGLES))),
     ]
     for case in cases:

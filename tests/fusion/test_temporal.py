@@ -196,7 +196,7 @@ def test_the_engine_carries_the_bias_into_glove_only_poses() -> None:
         np.zeros((N_ANGLES + 1, N_ANGLES)), np.zeros((N_MERGE_FEATURES, N_ANGLES)), temporal=prm
     )
     samples, times = streams(5.0, dropout=(3.0, 4.0))
-    out = run(samples, make_setup(times, local=LocalFusionParams(error_model=merge)))
+    out = run(samples, make_setup(times, local=LocalFusionParams(merge=merge)))
     late = [e for e in out if (e.t_ns - T0) / NS > 2.5]
     assert {e.kind for e in late} == {"camera", "glove"}
     assert any(e.hand_mode == "glove_only" and e.kind == "camera" for e in late)
@@ -208,6 +208,6 @@ def test_the_engine_carries_the_bias_into_glove_only_poses() -> None:
         np.testing.assert_allclose(inverse_kinematics(e.joints_Sc, SHAPE), e.angles, atol=1e-6)
     # Without the stage the glove-only poses keep the glove's error.
     plain = LearnedMerge(merge.glove_weights, merge.merge_weights)
-    out = run(samples, make_setup(times, local=LocalFusionParams(error_model=plain)))
+    out = run(samples, make_setup(times, local=LocalFusionParams(merge=plain)))
     glove_only = [e for e in out if e.kind == "glove"]
     assert min(np.abs(e.angles - true_angles((e.t_ns - T0) / NS)).min() for e in glove_only) > 0.07
