@@ -50,9 +50,23 @@ pose, ``x_Bu · y_Bf = R_Bu_Bf[0, 1] = 0``. With
 a correction ``εu`` changes this element by ``εu_z cos(flexion) - εu_y sin(flexion)``: over a
 take with varied elbow flexion the hinge fixes the upper arm's twist ``εu_y`` (and the tilt
 ``εu_z``); on the forearm it sees ``εf_x, εf_z`` (through the pronation) and the relative heading
-``δf - δu``. The forearm's own twist stays unobservable (it is the pronation itself) and stays at
-its prior. The hinge uses the two arm IMUs only, so every phase of the take serves, the camera
+``δf - δu``. The forearm's own twist is invisible to it (it is the pronation itself); the wrist
+term below sees it. The hinge uses the two arm IMUs only, so every phase of the take serves, the camera
 frames or not (:func:`hinge_times` picks the samples).
+
+**The wrist.** The forearm's twist can be seen where the camera sees the hand: the wrist is a
+2-DoF joint (:func:`handctl.body.skeleton.wrist_rotation`, ``R_Bf_H = Rz(flexion)
+Rx(deviation)``; the forearm's twist is the pronation, in the elbow), so the hand's dorsal axis
+stays perpendicular to the forearm's z axis in every pose, ``z_Bf · x_H = R_Bf_H[2, 0] = 0``.
+With the hand frame from the depth joints (:func:`handctl.body.hand.hand_frame_from_joints`,
+:attr:`SegmentMeasurements.x_H_Sc`) put in G through the head IMU and the camera,
+
+    z_Bf(t) · R_G_Sh(t) R_Sh_Sc x_H_Sc(t),   R_G_Bf = Rz(δf) R_G_Sf R_Bf_Sf^T Exp(εf),
+
+a twist ``εf_y`` changes this by about ``εf_y cos(flexion)``: the wrist fixes the forearm's
+twist, which the wrist positions and the hinge leave at its prior (on simulated takes the
+N-pose's forearm twist error, 2-6°, is most of its mounting error). It also sees ``εf_x`` and
+the forearm heading. Not in the paper, whose forearm IMU mounting is Eq. 9's alone.
 """
 
 from __future__ import annotations
@@ -114,10 +128,19 @@ HINGE_RATE_HZ = 10.0
 #: deg. It thins out still holds (the N-pose, where the flexion is constant and every sample
 #: repeats one constraint with correlated errors) to a sample or two, without the gyros.
 HINGE_MIN_TURN_DEG = 2.0
+#: σ of one wrist residual ``z_Bf · x_H`` (the sine of the hand's dorsal axis's departure from
+#: the plane normal to the forearm's z axis), rad: 3°. What the residual sees: the depth
+#: network's hand frame (on a simulated held-out take, 1.6° per frame about the hand's distal
+#: axis, no mean), the head and forearm IMUs' orientation noise, and for a real hand the
+#: wrist's departure from a 2-DoF joint (a few degrees of passive axial play) and the forearm
+#: IMU's strap turning on the skin with the pronation. About twice the simulated network's
+#: spread; with the ``soft_l1`` loss a frame whose hand frame is wrong counts little.
+WRIST_STD_DEG = 3.0
 
 
 _X = np.array([1.0, 0.0, 0.0])
 _Y = np.array([0.0, 1.0, 0.0])
+_Z = np.array([0.0, 0.0, 1.0])
 
 
 def _exp(v: FloatArray) -> FloatArray:
@@ -155,6 +178,11 @@ class MountRefinement:
     hinge_rms_before_deg, hinge_rms_after_deg : float, deg
         RMS departure of the forearm's long axis from the plane normal to the upper arm's
         flexion axis, at the start and at the solution (NaN without hinge samples).
+    n_wrist : int
+        Wrist residuals used (0: the wrist term was off or no frame had a hand frame).
+    wrist_rms_before_deg, wrist_rms_after_deg : float, deg
+        RMS departure of the hand's dorsal axis from the plane normal to the forearm's z axis,
+        at the start and at the solution (NaN without wrist residuals).
     heading_knots_ns : ndarray, shape (K,), int64
         Times of the heading knots, ns (K = 1: one constant heading per IMU).
     heading_track_deg : ndarray, shape (K, 3), deg
@@ -173,6 +201,9 @@ class MountRefinement:
     n_hinge: int = 0
     hinge_rms_before_deg: float = math.nan
     hinge_rms_after_deg: float = math.nan
+    n_wrist: int = 0
+    wrist_rms_before_deg: float = math.nan
+    wrist_rms_after_deg: float = math.nan
     heading_knots_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     heading_track_deg: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
 
@@ -195,6 +226,15 @@ class MountRefinement:
                     "hinge_rms_after_deg": self.hinge_rms_after_deg,
                 }
                 if self.n_hinge
+                else {}
+            ),
+            **(
+                {
+                    "n_wrist": self.n_wrist,
+                    "wrist_rms_before_deg": self.wrist_rms_before_deg,
+                    "wrist_rms_after_deg": self.wrist_rms_after_deg,
+                }
+                if self.n_wrist
                 else {}
             ),
         }
@@ -262,6 +302,25 @@ class _Hinge:
         # Only the relative heading of the two arm IMUs changes the product.
         rel = rotation_z(self.W @ (knots["forearm"] - knots["upper_arm"]))
         return np.einsum("ni,ni->n", x_u, np.einsum("nij,nj->ni", rel, y_f))
+
+
+class _Wrist:
+    """The wrist residual ``z_Bf · x_H`` for parameters p, over the frames with a hand frame."""
+
+    def __init__(self, chain: _Chain, rows: np.ndarray, x_H_Sc: FloatArray) -> None:
+        # x_H in G through the head IMU and the camera (the heading reference: no δ).
+        self.x_G = np.einsum("nji,nj->ni", chain.R_Sc_G[rows], x_H_Sc)
+        self.R_G_Bf0 = chain.R_G_B0["forearm"][rows]
+        self.W = chain.W[rows]
+
+    def __len__(self) -> int:
+        return int(self.x_G.shape[0])
+
+    def residual(self, p: FloatArray) -> FloatArray:
+        _, eps, knots = _unpack(p)
+        z_f = self.R_G_Bf0 @ (_exp(eps["forearm"]) @ _Z)
+        turn = rotation_z(self.W @ knots["forearm"])
+        return np.einsum("ni,ni->n", np.einsum("nij,nj->ni", turn, z_f), self.x_G)
 
 
 def hinge_times(
@@ -338,6 +397,8 @@ def refine_mounts(
     hinge_std_deg: float = HINGE_STD_DEG,
     hinge_rate_hz: float = HINGE_RATE_HZ,
     hinge_min_turn_deg: float = HINGE_MIN_TURN_DEG,
+    wrist: bool = True,
+    wrist_std_deg: float = WRIST_STD_DEG,
 ) -> MountRefinement:
     """Refine lengths, mountings and IMU headings jointly from the wrist measurements and the
     elbow hinge.
@@ -379,6 +440,12 @@ def refine_mounts(
         σ of one hinge residual (:data:`HINGE_STD_DEG`).
     hinge_rate_hz, hinge_min_turn_deg : float
         Hinge sampling (:func:`hinge_times`) over the whole time the arm IMUs cover.
+    wrist : bool
+        Add the wrist residuals of the frames with a hand frame
+        (:attr:`~handctl.calibration.segments.SegmentMeasurements.x_H_Sc`; see the module
+        docstring); without them the forearm's twist stays at its prior.
+    wrist_std_deg : float, deg
+        σ of one wrist residual (:data:`WRIST_STD_DEG`).
 
     Returns
     -------
@@ -396,9 +463,16 @@ def refine_mounts(
         raise CalibrationError(
             f"mount refinement needs at least 30 wrist measurements, got {n_all}"
         )
-    if not (mount_std_deg > 0 and heading_std_deg > 0 and max_frames >= 30 and hinge_std_deg > 0):
+    if not (
+        mount_std_deg > 0
+        and heading_std_deg > 0
+        and max_frames >= 30
+        and hinge_std_deg > 0
+        and wrist_std_deg > 0
+    ):
         raise ShapeError(
-            "mount_std_deg, heading_std_deg, hinge_std_deg must be > 0 and max_frames >= 30"
+            "mount_std_deg, heading_std_deg, hinge_std_deg, wrist_std_deg must be > 0 and "
+            "max_frames >= 30"
         )
     if not ((heading_knot_s is None or heading_knot_s > 0) and heading_walk_deg_per_sqrt_s > 0):
         raise ShapeError("heading_knot_s must be None or > 0, heading_walk_deg_per_sqrt_s > 0")
@@ -443,6 +517,12 @@ def refine_mounts(
             knot_weights(hinge_t, knots_ns),
         )
     sigma_hinge = math.radians(hinge_std_deg)
+    hand: _Wrist | None = None
+    if wrist and m.x_H_Sc is not None:
+        rows = np.flatnonzero(np.all(np.isfinite(m.x_H_Sc), axis=1))
+        if rows.shape[0]:
+            hand = _Wrist(chain, rows, m.x_H_Sc[rows])
+    sigma_wrist = math.radians(wrist_std_deg)
     n_params = _N_FIXED + n_knots * len(HEADING_KEYS)
     prior_mean = np.concatenate([prior.mean.as_array(), np.zeros(n_params - _N_LEN)])
     # Lengths, corrections and the first knot's headings: their priors; each later knot: a
@@ -464,12 +544,14 @@ def refine_mounts(
         parts = [r, (first - prior_mean[: _N_FIXED + n_head]) / prior_std, steps]
         if elbow is not None:
             parts.append(elbow.residual(p) / sigma_hinge)
+        if hand is not None:
+            parts.append(hand.residual(p) / sigma_wrist)
         return np.concatenate(parts)
 
-    def hinge_rms_deg(p: FloatArray) -> float:
-        if elbow is None:
+    def rms_deg(term: _Hinge | _Wrist | None, p: FloatArray) -> float:
+        if term is None:
             return math.nan
-        angle = np.arcsin(np.clip(elbow.residual(p), -1.0, 1.0))
+        angle = np.arcsin(np.clip(term.residual(p), -1.0, 1.0))
         return math.degrees(float(np.sqrt(np.mean(angle**2))))
 
     p0 = np.concatenate([start.as_array(), np.zeros(n_params - _N_LEN)])
@@ -519,6 +601,9 @@ def refine_mounts(
         rms_after_m=float(np.sqrt(np.mean((chain.predict(p) - m.z_Sc) ** 2))),
         n_frames=len(m),
         n_hinge=0 if elbow is None else len(elbow),
-        hinge_rms_before_deg=hinge_rms_deg(p0),
-        hinge_rms_after_deg=hinge_rms_deg(p),
+        hinge_rms_before_deg=rms_deg(elbow, p0),
+        hinge_rms_after_deg=rms_deg(elbow, p),
+        n_wrist=0 if hand is None else len(hand),
+        wrist_rms_before_deg=rms_deg(hand, p0),
+        wrist_rms_after_deg=rms_deg(hand, p),
     )

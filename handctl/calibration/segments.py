@@ -37,7 +37,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from handctl.body.hand import WRIST_NODES
+from handctl.body.hand import ALIGNMENT_NODES, WRIST_NODES, hand_frame_from_joints
 from handctl.body.skeleton import SEGMENT_NAMES, SegmentLengths, measurement_matrix
 from handctl.calibration.streams import ImuTrack, manual_segments
 from handctl.errors import CalibrationError, ShapeError
@@ -291,6 +291,11 @@ class SegmentMeasurements:
     counts : dict of str to int
         Frames in the track, frames with the hand found, unambiguous, with confident wrist
         nodes (= N): keys ``"frames"``, ``"found"``, ``"unambiguous"``, ``"confident"``.
+    x_H_Sc : ndarray, shape (N, 3), optional
+        The hand frame's dorsal axis (unit) in the camera frame
+        (:func:`~handctl.body.hand.hand_frame_from_joints` of the depth joints); NaN rows where
+        an alignment node is not confident. None: not measured. The refinement's wrist term
+        reads it (:mod:`handctl.calibration.mount_refine`).
     """
 
     t_ns: np.ndarray
@@ -299,6 +304,7 @@ class SegmentMeasurements:
     alpha_wrist: FloatArray
     lag_s: float = 0.0
     counts: dict[str, int] = field(default_factory=dict)
+    x_H_Sc: FloatArray | None = None
 
     def __post_init__(self) -> None:
         t = np.asarray(self.t_ns)
@@ -317,6 +323,11 @@ class SegmentMeasurements:
         object.__setattr__(self, "z_Sc", z)
         object.__setattr__(self, "H", H)
         object.__setattr__(self, "alpha_wrist", a)
+        if self.x_H_Sc is not None:
+            x = np.asarray(self.x_H_Sc, dtype=np.float64)
+            if x.shape != (n, 3):
+                raise ShapeError(f"x_H_Sc must have shape ({n}, 3), got {x.shape}")
+            object.__setattr__(self, "x_H_Sc", x)
 
     def __len__(self) -> int:
         return int(self.t_ns.shape[0])
@@ -331,6 +342,7 @@ class SegmentMeasurements:
             self.alpha_wrist[idx],
             self.lag_s,
             dict(self.counts),
+            None if self.x_H_Sc is None else self.x_H_Sc[idx],
         )
 
 
@@ -461,6 +473,20 @@ def usable_wrist_frames(
         "confident": int(confident.sum()),
     }
     return confident, counts
+
+
+def hand_axes(track: DepthTrack, mask: np.ndarray, alpha_min: float) -> FloatArray:
+    """The hand's dorsal axis in the camera frame, (M, 3), at the frames ``mask`` selects;
+    NaN rows where an alignment node's α is below ``alpha_min`` or its position not finite."""
+    joints = np.asarray(track.joints_Sc, dtype=np.float64)[mask]
+    alpha = np.asarray(track.alpha, dtype=np.float64)[mask][:, list(ALIGNMENT_NODES)]
+    nodes = joints[:, list(ALIGNMENT_NODES), :]
+    good = np.all(np.isfinite(nodes), axis=(1, 2)) & np.all(alpha >= alpha_min, axis=1)
+    x = np.full((joints.shape[0], 3), np.nan)
+    if good.any():
+        R_Sc_H, _ = hand_frame_from_joints(joints[good])
+        x[good] = R_Sc_H[:, :, 0]
+    return x
 
 
 def _wrist_data(
@@ -609,7 +635,8 @@ def segment_measurements(
     t_cam, z, alpha, counts = _wrist_data(track, alpha_min)
     t = t_cam - round(lag * _NS)
     H = chain_matrices(imus, mounts, R_Sh_Sc, R_G_Bt, t)
-    return SegmentMeasurements(t, z, H, alpha, lag, counts)
+    mask, _ = usable_wrist_frames(track, alpha_min=alpha_min)  # the frames of _wrist_data
+    return SegmentMeasurements(t, z, H, alpha, lag, counts, hand_axes(track, mask, alpha_min))
 
 
 def information_matrix(

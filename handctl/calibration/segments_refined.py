@@ -87,6 +87,7 @@ def _concat(parts: list[SegmentMeasurements]) -> SegmentMeasurements:
         np.concatenate([m.alpha_wrist for m in parts]),
         parts[0].lag_s,
         {k: sum(m.counts.get(k, 0) for m in parts) for k in parts[0].counts},
+        None if any(m.x_H_Sc is None for m in parts) else np.concatenate([m.x_H_Sc for m in parts]),
     )
 
 

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 
+from handctl.body.hand import BASE_JOINTS
 from handctl.calibration.mount_refine import hinge_times, refine_mounts
 from handctl.calibration.segments import (
     calibrate_segments,
@@ -81,10 +83,10 @@ def test_refinement_removes_mount_and_heading_bias(seed: int) -> None:
     for loc in ("upper_arm", "forearm"):
         assert tilt(ref.mounts[loc], s.mounts[loc]) < 0.5 * tilt(mounts[loc], s.mounts[loc]) + 0.3
         assert ref.observed[loc][0] > 0.5
-    # The elbow hinge observes the upper arm's twist; the forearm's twist (the pronation) stays
-    # at its prior.
-    assert ref.observed["upper_arm"][1] > 0.5 and ref.observed["forearm"][1] < 0.1
-    assert float(rotation_angle(ref.mounts["upper_arm"], s.mounts["upper_arm"])) < np.radians(1.0)
+    # The elbow hinge observes the upper arm's twist, the wrist the forearm's (the pronation).
+    assert ref.observed["upper_arm"][1] > 0.5 and ref.observed["forearm"][1] > 0.5
+    for loc in ("upper_arm", "forearm"):
+        assert float(rotation_angle(ref.mounts[loc], s.mounts[loc])) < np.radians(1.0)
     assert float(rotation_angle(ref.mounts["head"], s.mounts["head"])) < np.radians(3.0)
     assert ref.n_hinge > 100 and ref.hinge_rms_after_deg < ref.hinge_rms_before_deg
     json.dumps(ref.to_dict())
@@ -130,7 +132,35 @@ def test_hinge_recovers_the_upper_arms_twist() -> None:
     assert with_hinge.hinge_rms_before_deg > 2.0 > 0.5 > with_hinge.hinge_rms_after_deg
     # The lengths do not suffer.
     err = np.abs(with_hinge.lengths.as_array() - s.lengths.as_array())
-    assert err.max() < 0.006
+    err_without_hinge = np.abs(without.lengths.as_array() - s.lengths.as_array())
+    assert err.max() < 0.007 and err.max() < err_without_hinge.max() + 0.0005
+
+
+def test_wrist_recovers_the_forearms_twist() -> None:
+    s = synthetic_take(4, duration_s=20.0)
+    imus = _with_orientation_noise(s.imus, 0.5, seed=8)
+    mounts = dict(s.mounts)
+    # 5° about the forearm's own long axis (body y): neither the wrist positions nor the elbow
+    # hinge can see it (it is the pronation).
+    mounts["forearm"] = rotation_y(np.radians(5.0)) @ s.mounts["forearm"]
+    prior = population_prior(1.75, std_m=0.03)
+    m = segment_measurements(s.track, imus, mounts, s.R_Sh_Sc, s.R_G_Bt, lag_s=s.lag_s)
+    assert m.x_H_Sc is not None and np.isfinite(m.x_H_Sc).all()
+    args = (m, imus, mounts, s.R_Sh_Sc, s.R_G_Bt, s.lengths, prior)
+    without = refine_mounts(*args, wrist=False)
+    with_wrist = refine_mounts(*args)
+    err_without = _axial_error_deg(without.mounts["forearm"], s.mounts["forearm"])
+    err_with = _axial_error_deg(with_wrist.mounts["forearm"], s.mounts["forearm"])
+    assert abs(err_without[1]) > 4.5 and without.observed["forearm"][1] < 0.05
+    assert abs(err_with[1]) < 0.5 and with_wrist.observed["forearm"][1] > 0.8
+    assert without.n_wrist == 0 and with_wrist.n_wrist == len(m)
+    # The residual drops from the twist to the hand frame's noise (1.5° per axis per frame).
+    assert with_wrist.wrist_rms_before_deg > 3.0 > 2.0 > with_wrist.wrist_rms_after_deg
+    assert "n_wrist" in with_wrist.to_dict() and "n_wrist" not in without.to_dict()
+    # Measurements without hand frames (older callers) leave the term out.
+    plain = refine_mounts(dataclasses.replace(m, x_H_Sc=None), *args[1:])
+    assert plain.n_wrist == 0
+    np.testing.assert_allclose(plain.mounts["forearm"], without.mounts["forearm"], atol=1e-9)
 
 
 def test_hinge_times_thin_out_a_still_hold() -> None:
@@ -220,3 +250,18 @@ def test_heading_knots_follow_headings_that_wander_over_the_take() -> None:
     assert np.sqrt(np.mean((fitted - true) ** 2)) < 1.5
     with pytest.raises(ShapeError, match="heading_knot_s"):
         refine_mounts(*args, heading_knot_s=0.0)
+
+
+def test_hand_axes_are_left_out_where_the_palm_is_not_confident() -> None:
+    s = synthetic_take(5, duration_s=6.0)
+    alpha = s.track.alpha.copy()
+    alpha[::2, BASE_JOINTS[2]] = 0.1  # the middle finger's base, every other frame
+    track = dataclasses.replace(s.track, alpha=alpha)
+    m = segment_measurements(track, s.imus, s.mounts, s.R_Sh_Sc, s.R_G_Bt, lag_s=s.lag_s)
+    assert m.x_H_Sc is not None
+    rows = np.isfinite(m.x_H_Sc).all(axis=1)
+    np.testing.assert_array_equal(rows, alpha[:, BASE_JOINTS[2]] > 0.5)
+    np.testing.assert_allclose(np.linalg.norm(m.x_H_Sc[rows], axis=1), 1.0, atol=1e-9)
+    ref = refine_mounts(m, s.imus, s.mounts, s.R_Sh_Sc, s.R_G_Bt, s.lengths, population_prior(1.75))
+    assert ref.n_wrist == rows.sum()
+    assert m.select(np.flatnonzero(rows)).x_H_Sc.shape == (rows.sum(), 3)

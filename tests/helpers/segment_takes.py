@@ -1,7 +1,8 @@
 """Synthetic inputs of the segment-length tests: a known skeleton moving, seen by IMUs and a camera.
 
 The wrist positions come from :func:`handctl.body.skeleton.skeleton_points_G` and the camera's
-own pose (``R_G_Sc = R_G_Bh R_Bh_Sc``), not from the measurement matrix under test.
+own pose (``R_G_Sc = R_G_Bh R_Bh_Sc``), not from the measurement matrix under test; the hand
+hangs from the forearm through the 2-DoF wrist (:func:`handctl.body.skeleton.wrist_rotation`).
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from handctl.body.hand import WRIST_NODES
+from handctl.body.hand import WRIST_NODES, default_hand_shape, forward_kinematics
 from handctl.body.skeleton import (
     R_G_BT_FACING_NORTH,
     SegmentLengths,
@@ -18,6 +19,7 @@ from handctl.body.skeleton import (
     head_rotation,
     skeleton_points_G,
     upper_arm_rotation,
+    wrist_rotation,
 )
 from handctl.calibration.streams import ImuTrack
 from handctl.geometry.quaternions import (
@@ -53,7 +55,8 @@ class SyntheticTake:
     ----------
     imus : dict of str to ImuTrack
     track : DepthTrack
-        Wrist nodes placed symmetrically about the noisy wrist centre.
+        The default hand (open) about the noisy wrist centre, its frame turned by the wrist's
+        flexion and deviation and by a small white rotation (the network's hand frame noise).
     mounts : dict of str to (3, 3)
         True ``R_B_S``.
     R_Sh_Sc, R_G_Bt : (3, 3)
@@ -84,6 +87,7 @@ def synthetic_take(
     jitter_s: float = 0.003,
     head_amp_rad: float = 0.5,
     alpha: float = 0.9,
+    hand_noise_deg: float = 1.5,
 ) -> SyntheticTake:
     """A take of free arm and head motion with the hand always in view.
 
@@ -100,7 +104,9 @@ def synthetic_take(
     head_amp_rad : float, rad
         Amplitude of head yaw and pitch (0: a still head).
     alpha : float
-        Confidence of every wrist node.
+        Confidence of every joint.
+    hand_noise_deg : float, deg
+        Per-axis white rotation of each frame's hand about the wrist centre.
     """
     rng = np.random.default_rng(seed)
     if lengths is None:
@@ -122,7 +128,8 @@ def synthetic_take(
             _sines(r, t, 0.6, 0.4), _sines(r, t, 0.4, 0.2), _sines(r, t, 0.4)
         )
         R_G_Bf = R_G_Bu @ elbow_rotation(_sines(r, t, 0.5, 1.2), _sines(r, t, 0.6))
-        return {"head": R_G_Bh, "upper_arm": R_G_Bu, "forearm": R_G_Bf}
+        R_G_H = R_G_Bf @ wrist_rotation(_sines(r, t, 0.5), _sines(r, t, 0.2))
+        return {"head": R_G_Bh, "upper_arm": R_G_Bu, "forearm": R_G_Bf, "hand": R_G_H}
 
     motion_seed = int(rng.integers(2**31))
     t_imu = np.arange(0, duration_s, 0.01)
@@ -131,7 +138,8 @@ def synthetic_take(
     R_cam = body(t_cam, np.random.default_rng(motion_seed))  # same sines, other times
 
     imus = {}
-    for loc, R_G_B in R_imu.items():
+    for loc in ("head", "upper_arm", "forearm"):
+        R_G_B = R_imu[loc]
         q = quaternion_from_matrix(R_G_B @ mounts[loc])
         t_log = np.round(t_imu * NS).astype(np.int64)
         imus[loc] = ImuTrack(
@@ -149,10 +157,13 @@ def synthetic_take(
     wrist = np.einsum("nji,nj->ni", R_G_Sc, pts["G"] - pts["A"])
     noisy = wrist + noise_m * rng.standard_normal(wrist.shape)
     n = t_cam.size
-    joints = np.full((n, 23, 3), 0.05) + noisy[:, None, :]
-    half = np.array([0.0, 0.0, 0.03])
-    joints[:, WRIST_NODES[0]] = noisy + half
-    joints[:, WRIST_NODES[1]] = noisy - half
+    # Its own generator: the draws above stay those of the takes before the hand was added.
+    hand_rng = np.random.default_rng(seed + 10_000)
+    p_H = forward_kinematics(np.zeros(21), default_hand_shape())
+    p_H = p_H - p_H[list(WRIST_NODES)].mean(axis=0)
+    jitter = np.stack([small_rotation(hand_rng, np.radians(hand_noise_deg)) for _ in range(n)])
+    R_Sc_H = np.einsum("nji,njk->nik", R_G_Sc, R_cam["hand"]) @ jitter
+    joints = np.einsum("nij,kj->nki", R_Sc_H, p_H) + noisy[:, None, :]
     log = t_cam + lag_s + jitter_s * rng.standard_normal(n)
     track = DepthTrack(
         log_time_ns=np.round(log * NS).astype(np.int64),
