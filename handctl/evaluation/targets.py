@@ -264,19 +264,35 @@ def _imu_only_detail(s: Mapping[str, Any]) -> str:
     return ", ".join(parts)
 
 
+def _mounting(s: Mapping[str, Any], location: str) -> float | None:
+    """The mounting tracking uses: refined when the profile has it, else the N-pose's."""
+    refined = number(get(s, "mounting_deg", location))
+    return refined if refined is not None else number(get(s, "npose_deg", location))
+
+
 def _npose(location: str) -> Target:
     where = location.replace("_", " ")
+
+    def detail(s: Mapping[str, Any]) -> str:
+        raw = number(get(s, "npose_deg", location))
+        refined = get(s, "mounting_deg", location) is not None
+        return (
+            f"{'refined' if refined else 'N-pose'}; N-pose (Eq. 9) "
+            f"{'n/a' if raw is None else deg(raw)}"
+        )
+
     return Target(
         "calibration",
-        f"N-pose mounting error, {where} IMU",
-        lambda s: number(get(s, "npose_deg", location)),
+        f"mounting error used for tracking, {where} IMU",
+        lambda s: _mounting(s, location),
         3.0,
         False,
         deg,
+        detail=detail,
         issue=4,
         title=f"{where} IMU mounting",
-        what=f"How far the {where} IMU's estimated mounting on the body is off, from the "
-        "N-pose hold.",
+        what=f"How far the {where} IMU's mounting on the body that tracking uses is off: the "
+        "N-pose's (Eq. 9), refined on the camera's wrist positions, the elbow and the wrist.",
     )
 
 

@@ -343,16 +343,29 @@ def test_the_tape_measure_target_reads_the_headed_skeletons() -> None:
     assert raw.value == pytest.approx(3.0) and "without" not in raw.shown
 
 
+def by_figure(rows: list[Any]) -> dict[str, Any]:
+    return {r.figure: r for r in rows}
+
+
 def test_pass_fail_marks(tmp_path: Path) -> None:
     metrics = full_metrics()
     rows = summary_rows(metrics)
     assert len(rows) == len(TARGETS)
     status = {r.figure: r.status for r in rows}
     failing = {
-        "N-pose mounting error, upper arm IMU",
+        "mounting error used for tracking, upper arm IMU",
         "merged / min(depth, glove) mean angle deviation (Table 4)",
     }
     assert {f for f, s in status.items() if s == "fail"} == failing
+    # Without refined mountings the N-pose's are scored; with them, the refined ones.
+    upper = "mounting error used for tracking, upper arm IMU"
+    assert by_figure(rows)[upper].value == pytest.approx(3.4)
+    assert "N-pose; N-pose (Eq. 9) 3.40°" in by_figure(rows)[upper].shown
+    refined = full_metrics()
+    refined["calibration"]["mounting_deg"] = {"head": 0.5, "upper_arm": 0.8, "forearm": 0.6}
+    row = by_figure(summary_rows(refined))[upper]
+    assert row.value == pytest.approx(0.8) and row.status == "pass"
+    assert "refined; N-pose (Eq. 9) 3.40°" in row.shown
     assert {f for f, s in status.items() if s == "n/a"} == set()
     by = {r.figure: r for r in rows}
     assert by["side-tuned / generic joint-angle MAE"].value == pytest.approx(0.5)
