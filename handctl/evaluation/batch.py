@@ -60,7 +60,9 @@ __all__ = [
 
 BATCH_FILE = "batch.json"
 SUMMARY_FILE = "summary.json"
-SUMMARY_SCHEMA = "handctl batch summary v1"
+SUMMARY_SCHEMA = "handctl batch summary v2"
+"""v2: the three IMU mounting figures are ``mounting error used for tracking, ... IMU`` (v1:
+``N-pose mounting error, ... IMU``, which scored Eq. 9's mountings alone)."""
 
 _PACKAGE = Path(__file__).resolve().parents[1]
 #: Folders of the models an evaluation may read by default; their files enter the input key.
