@@ -108,15 +108,21 @@ def _axial_error_deg(R_est: np.ndarray, R_true: np.ndarray) -> np.ndarray:
     return np.degrees(rotvec_from_quaternion(quaternion_from_matrix(R_true @ R_est.T)))
 
 
-def test_hinge_recovers_the_upper_arms_twist() -> None:
-    s = synthetic_take(3, duration_s=20.0)
-    imus = _with_orientation_noise(s.imus, 0.5, seed=7)
+def _twisted(seed: int, location: str, deg: float) -> tuple[object, tuple]:
+    """A 20 s synthetic take with BNO055-like orientation noise whose ``location`` mounting
+    is turned by ``deg`` about the segment's own long axis (body y), which the wrist positions
+    cannot see; returns the take and :func:`refine_mounts`' positional arguments."""
+    s = synthetic_take(seed, duration_s=20.0)
+    imus = _with_orientation_noise(s.imus, 0.5, seed=seed + 4)
     mounts = dict(s.mounts)
-    # 4° about the upper arm's own long axis (body y): the wrist cannot see it.
-    mounts["upper_arm"] = rotation_y(np.radians(4.0)) @ s.mounts["upper_arm"]
+    mounts[location] = rotation_y(np.radians(deg)) @ s.mounts[location]
     prior = population_prior(1.75, std_m=0.03)
     m = segment_measurements(s.track, imus, mounts, s.R_Sh_Sc, s.R_G_Bt, lag_s=s.lag_s)
-    args = (m, imus, mounts, s.R_Sh_Sc, s.R_G_Bt, s.lengths, prior)
+    return s, (m, imus, mounts, s.R_Sh_Sc, s.R_G_Bt, s.lengths, prior)
+
+
+def test_hinge_recovers_the_upper_arms_twist() -> None:
+    s, args = _twisted(3, "upper_arm", 4.0)
     without = refine_mounts(*args, hinge=False)
     with_hinge = refine_mounts(*args)
     err_without = _axial_error_deg(without.mounts["upper_arm"], s.mounts["upper_arm"])
@@ -137,16 +143,10 @@ def test_hinge_recovers_the_upper_arms_twist() -> None:
 
 
 def test_wrist_recovers_the_forearms_twist() -> None:
-    s = synthetic_take(4, duration_s=20.0)
-    imus = _with_orientation_noise(s.imus, 0.5, seed=8)
-    mounts = dict(s.mounts)
-    # 5° about the forearm's own long axis (body y): neither the wrist positions nor the elbow
-    # hinge can see it (it is the pronation).
-    mounts["forearm"] = rotation_y(np.radians(5.0)) @ s.mounts["forearm"]
-    prior = population_prior(1.75, std_m=0.03)
-    m = segment_measurements(s.track, imus, mounts, s.R_Sh_Sc, s.R_G_Bt, lag_s=s.lag_s)
+    # 5° of forearm twist: the elbow hinge cannot see it either (it is the pronation).
+    s, args = _twisted(4, "forearm", 5.0)
+    m = args[0]
     assert m.x_H_Sc is not None and np.isfinite(m.x_H_Sc).all()
-    args = (m, imus, mounts, s.R_Sh_Sc, s.R_G_Bt, s.lengths, prior)
     without = refine_mounts(*args, wrist=False)
     with_wrist = refine_mounts(*args)
     err_without = _axial_error_deg(without.mounts["forearm"], s.mounts["forearm"])

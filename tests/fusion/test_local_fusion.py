@@ -258,30 +258,25 @@ def test_any_merge_of_the_protocol_is_used_as_it_says() -> None:
     R, p = _pose(56)
     depth_angles = _moderate_angles(rng)
     glove = depth_angles + 0.2
-    joints = _place(depth_angles, shape, R, p)
     assert all(isinstance(merge_for(n), Merge) for n in ("alpha", "error-model", "learned"))
     assert isinstance(_HalfWay(), Merge) and not isinstance(object(), Merge)
-    out = fuse_local(
-        glove,
-        shape,
-        joints_Sc=joints,
-        alpha=np.full(N_JOINTS, 0.3),
-        finger_ambiguous=NO_FINGER,
-        hand_ambiguous=False,
-        params=LocalFusionParams(merge=_HalfWay()),
-    )
+
+    def fused(params: LocalFusionParams) -> Any:  # α 0.3 everywhere, no ambiguity
+        return fuse_local(
+            glove,
+            shape,
+            joints_Sc=_place(depth_angles, shape, R, p),
+            alpha=np.full(N_JOINTS, 0.3),
+            finger_ambiguous=NO_FINGER,
+            hand_ambiguous=False,
+            params=params,
+        )
+
+    out = fused(LocalFusionParams(merge=_HalfWay()))
     np.testing.assert_allclose(out.angles, depth_angles + 0.1, atol=1e-9)
     assert np.all(out.alpha_used == 0.5)
-    # The α rule through the protocol: α 0.3 everywhere moves every angle 0.3 of the way.
-    rule = fuse_local(
-        glove,
-        shape,
-        joints_Sc=joints,
-        alpha=np.full(N_JOINTS, 0.3),
-        finger_ambiguous=NO_FINGER,
-        hand_ambiguous=False,
-    )
-    np.testing.assert_allclose(rule.angles, glove - 0.3 * 0.2, atol=1e-9)
+    # The α rule through the protocol moves every angle 0.3 of the way.
+    np.testing.assert_allclose(fused(LocalFusionParams()).angles, glove - 0.3 * 0.2, atol=1e-9)
     with pytest.raises(ShapeError, match="chain features"):
         merge_for("learned").merge(glove[None], depth_angles[None], np.ones((1, N_ANGLES)))
 
