@@ -54,11 +54,14 @@ from handctl.geometry.quaternions import (
     matrix_from_quaternion,
     quaternion_canonical,
     quaternion_from_matrix,
-    quaternion_from_rotvec,
     quaternion_slerp,
-    rotvec_from_quaternion,
 )
-from handctl.geometry.rotations import rotation_angle, rotation_z
+from handctl.geometry.rotations import (
+    rotation_angle,
+    rotation_from_rotvec,
+    rotation_z,
+    rotvec_from_rotation,
+)
 from handctl.session.reader import SessionReader
 from handctl.session.samples import CameraInfoSample, ColorImage
 from handctl.session.topics import COLOR_IMAGE, COLOR_INFO, DEPTH_INFO
@@ -387,14 +390,6 @@ def _view_arrays(views: Sequence[BoardView]) -> tuple[np.ndarray, np.ndarray]:
     return np.stack(A), np.stack(B)
 
 
-def _log(R: np.ndarray) -> np.ndarray:
-    return rotvec_from_quaternion(quaternion_canonical(quaternion_from_matrix(R)))
-
-
-def _exp(v: np.ndarray) -> np.ndarray:
-    return matrix_from_quaternion(quaternion_from_rotvec(v))
-
-
 def _mean_of(R: np.ndarray) -> np.ndarray:
     return mean_rotation(quaternion_from_matrix(R)).R
 
@@ -502,9 +497,9 @@ def _refine_heading(
     Bt = np.swapaxes(B, -1, -2)
 
     def residual(p: np.ndarray) -> np.ndarray:
-        X = X0 @ _exp(p[:3])
+        X = X0 @ rotation_from_rotvec(p[:3])
         E = rotation_z(-(W @ p[3:])) @ A @ X @ Bt
-        parts = [_log(E).reshape(-1)]
+        parts = [rotvec_from_rotation(E).reshape(-1)]
         if prior_rad is not None:
             parts.append([p[3] / prior_rad * sigma[0]])
         if k > 1:
@@ -512,7 +507,12 @@ def _refine_heading(
         return np.concatenate(parts)
 
     # Per-axis view noise: from the Eq. 15 spread, refined once after the first solve.
-    sigma = [max(float(np.std(_log(np.swapaxes(A, -1, -2) @ B @ X0.T), axis=0).mean()), 1e-6)]
+    sigma = [
+        max(
+            float(np.std(rotvec_from_rotation(np.swapaxes(A, -1, -2) @ B @ X0.T), axis=0).mean()),
+            1e-6,
+        )
+    ]
     p = np.concatenate([np.zeros(3), np.full(k, psi0)])
     for _ in range(2):
         sol = least_squares(residual, p, method="lm", xtol=1e-14, ftol=1e-14)
@@ -521,7 +521,7 @@ def _refine_heading(
         sigma = [max(float(np.sqrt(np.mean(res**2) * 3 * n / max(3 * n - 3 - k, 1))), 1e-9)]
     J = sol.jac
     cov = np.linalg.pinv(J.T @ J) * sigma[0] ** 2
-    X = X0 @ _exp(p[:3])
+    X = X0 @ rotation_from_rotvec(p[:3])
     angles = np.linalg.norm(res, axis=1)
     return X, p[3:], cov, angles
 
@@ -576,7 +576,7 @@ def calibrate_camera_imu(
         X = eq15_literal(usable)
         per_view = np.swapaxes(A, -1, -2) @ B
         resid = rotation_angle(per_view, X[None])
-        dev = _log(np.swapaxes(X, -1, -2)[None] @ per_view)
+        dev = rotvec_from_rotation(np.swapaxes(X, -1, -2)[None] @ per_view)
         axes = np.degrees(np.std(dev, axis=0) / math.sqrt(len(usable)))
         # Eq. 15 cannot see the relative heading: its full prior enters, about Sh's vertical.
         heading = 0.0 if heading_prior_deg is None else heading_prior_deg

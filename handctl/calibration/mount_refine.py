@@ -51,8 +51,8 @@ a correction ``εu`` changes this element by ``εu_z cos(flexion) - εu_y sin(fl
 take with varied elbow flexion the hinge fixes the upper arm's twist ``εu_y`` (and the tilt
 ``εu_z``); on the forearm it sees ``εf_x, εf_z`` (through the pronation) and the relative heading
 ``δf - δu``. The forearm's own twist is invisible to it (it is the pronation itself); the wrist
-term below sees it. The hinge uses the two arm IMUs only, so every phase of the take serves, the camera
-frames or not (:func:`hinge_times` picks the samples).
+term below sees it. The hinge uses the two arm IMUs only, so every phase of the take serves, the
+camera frames or not (:func:`hinge_times` picks the samples).
 
 **The wrist.** The forearm's twist can be seen where the camera sees the hand: the wrist is a
 2-DoF joint (:func:`handctl.body.skeleton.wrist_rotation`, ``R_Bf_H = Rz(flexion)
@@ -98,8 +98,7 @@ from handctl.calibration.segments import (
 from handctl.calibration.streams import ImuTrack
 from handctl.errors import CalibrationError, ShapeError
 from handctl.geometry.checks import FloatArray, check_rotation_matrix
-from handctl.geometry.quaternions import matrix_from_quaternion, quaternion_from_rotvec
-from handctl.geometry.rotations import rotation_z
+from handctl.geometry.rotations import rotation_from_rotvec, rotation_z
 
 #: Mountings corrected, in parameter order.
 MOUNT_KEYS: tuple[str, ...] = ("upper_arm", "forearm", "head")
@@ -141,10 +140,6 @@ WRIST_STD_DEG = 3.0
 _X = np.array([1.0, 0.0, 0.0])
 _Y = np.array([0.0, 1.0, 0.0])
 _Z = np.array([0.0, 0.0, 1.0])
-
-
-def _exp(v: FloatArray) -> FloatArray:
-    return np.asarray(matrix_from_quaternion(quaternion_from_rotvec(v)))
 
 
 @dataclass(frozen=True)
@@ -267,9 +262,17 @@ class _Chain:
     def H(self, p: FloatArray) -> FloatArray:
         _, eps, knots = _unpack(p)
         head = {k: self.W @ v for k, v in knots.items()}
-        R_G_Bh = self.R_G_B0["head"] @ _exp(eps["head"])
-        R_G_Bu = rotation_z(head["upper_arm"]) @ self.R_G_B0["upper_arm"] @ _exp(eps["upper_arm"])
-        R_G_Bf = rotation_z(head["forearm"]) @ self.R_G_B0["forearm"] @ _exp(eps["forearm"])
+        R_G_Bh = self.R_G_B0["head"] @ rotation_from_rotvec(eps["head"])
+        R_G_Bu = (
+            rotation_z(head["upper_arm"])
+            @ self.R_G_B0["upper_arm"]
+            @ rotation_from_rotvec(eps["upper_arm"])
+        )
+        R_G_Bf = (
+            rotation_z(head["forearm"])
+            @ self.R_G_B0["forearm"]
+            @ rotation_from_rotvec(eps["forearm"])
+        )
         R_G_Bt = rotation_z(head["trunk"]) @ self.R_G_Bt0
         return measurement_matrix(self.R_Sc_G, R_G_Bh, R_G_Bt, R_G_Bu, R_G_Bf)
 
@@ -297,8 +300,8 @@ class _Hinge:
     def residual(self, p: FloatArray) -> FloatArray:
         _, eps, knots = _unpack(p)
         # x of Bu and y of Bf in G; Exp(ε) acts on the body axis before the frame turns it.
-        x_u = self.R_G_Bu0 @ (_exp(eps["upper_arm"]) @ _X)
-        y_f = self.R_G_Bf0 @ (_exp(eps["forearm"]) @ _Y)
+        x_u = self.R_G_Bu0 @ (rotation_from_rotvec(eps["upper_arm"]) @ _X)
+        y_f = self.R_G_Bf0 @ (rotation_from_rotvec(eps["forearm"]) @ _Y)
         # Only the relative heading of the two arm IMUs changes the product.
         rel = rotation_z(self.W @ (knots["forearm"] - knots["upper_arm"]))
         return np.einsum("ni,ni->n", x_u, np.einsum("nij,nj->ni", rel, y_f))
@@ -318,7 +321,7 @@ class _Wrist:
 
     def residual(self, p: FloatArray) -> FloatArray:
         _, eps, knots = _unpack(p)
-        z_f = self.R_G_Bf0 @ (_exp(eps["forearm"]) @ _Z)
+        z_f = self.R_G_Bf0 @ (rotation_from_rotvec(eps["forearm"]) @ _Z)
         turn = rotation_z(self.W @ knots["forearm"])
         return np.einsum("ni,ni->n", np.einsum("nij,nj->ni", turn, z_f), self.x_G)
 
@@ -583,7 +586,7 @@ def refine_mounts(
     observed = np.clip(1.0 - post_std / x_scale, 0.0, 1.0)
     lengths, eps, knots = _unpack(p)
     # R_G_B = R_G_S R_B_S^T Exp(ε) = R_G_S (Exp(-ε) R_B_S)^T: the corrected mounting.
-    new_mounts = {loc: _exp(-eps[loc]) @ R_B_S[loc] for loc in MOUNT_KEYS}
+    new_mounts = {loc: rotation_from_rotvec(-eps[loc]) @ R_B_S[loc] for loc in MOUNT_KEYS}
     obs = {"lengths": observed[:_N_LEN]}
     for i, k in enumerate(MOUNT_KEYS):
         obs[k] = observed[_N_LEN + 3 * i : _N_LEN + 3 * i + 3]

@@ -30,9 +30,11 @@ from handctl.geometry.quaternions import (
 )
 from handctl.geometry.rotations import (
     rotation_angle,
+    rotation_from_rotvec,
     rotation_x,
     rotation_y,
     rotation_z,
+    rotvec_from_rotation,
     skew,
     wrap_angle,
 )
@@ -60,10 +62,12 @@ __all__ = [
     "quaternion_slerp",
     "rotation_angle",
     "rotation_from_centered",
+    "rotation_from_rotvec",
     "rotation_x",
     "rotation_y",
     "rotation_z",
     "rotvec_from_quaternion",
+    "rotvec_from_rotation",
     "scipy_from_quaternion",
     "skew",
     "wrap_angle",

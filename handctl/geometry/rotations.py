@@ -1,4 +1,5 @@
-"""Elementary rotation matrices, the geodesic angle between rotations, angle wrapping."""
+"""Elementary rotation matrices, SO(3)'s exponential and logarithm, the geodesic angle between
+rotations, angle wrapping."""
 
 from __future__ import annotations
 
@@ -6,6 +7,12 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from handctl.geometry.checks import FloatArray, check_finite, check_points, check_rotation_matrix
+from handctl.geometry.quaternions import (
+    matrix_from_quaternion,
+    quaternion_from_matrix,
+    quaternion_from_rotvec,
+    rotvec_from_quaternion,
+)
 
 
 def _elementary(angle: ArrayLike, axis: int) -> FloatArray:
@@ -84,6 +91,35 @@ def skew(v: ArrayLike) -> FloatArray:
     S[..., 2, 0] = -v[..., 1]
     S[..., 2, 1] = v[..., 0]
     return S
+
+
+def rotation_from_rotvec(v: ArrayLike) -> FloatArray:
+    """The rotation matrix of a rotation vector (SO(3)'s exponential map).
+
+    Parameters
+    ----------
+    v : array_like, shape (..., 3), rad
+        Axis times angle.
+
+    Returns
+    -------
+    ndarray, shape (..., 3, 3)
+    """
+    return np.asarray(matrix_from_quaternion(quaternion_from_rotvec(v)))
+
+
+def rotvec_from_rotation(R: ArrayLike) -> FloatArray:
+    """The rotation vector of a rotation matrix, angle in [0, pi] (SO(3)'s logarithm).
+
+    Parameters
+    ----------
+    R : array_like, shape (..., 3, 3)
+
+    Returns
+    -------
+    ndarray, shape (..., 3), rad
+    """
+    return rotvec_from_quaternion(quaternion_from_matrix(R))
 
 
 def rotation_angle(R1: ArrayLike, R2: ArrayLike) -> FloatArray:

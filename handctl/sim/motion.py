@@ -37,7 +37,7 @@ from handctl.body.skeleton import (
     upper_arm_rotation,
 )
 from handctl.errors import ShapeError
-from handctl.geometry.rotations import rotation_x, rotation_z
+from handctl.geometry.rotations import rotation_from_rotvec, rotation_x, rotation_z
 
 if TYPE_CHECKING:
     from handctl.body.hand import HandShape
@@ -768,11 +768,10 @@ class HeldBoard:
     active_s: tuple[float, float]
 
     def __call__(self, t_s: FloatArray) -> BoardState:
-        from handctl.geometry.quaternions import matrix_from_quaternion, quaternion_from_rotvec
 
         t = _times(t_s)
         values = self.path(t)
-        R_ref_Sp = matrix_from_quaternion(quaternion_from_rotvec(values[:, :3]))
+        R_ref_Sp = rotation_from_rotvec(values[:, :3])
         R_G_Sp = np.asarray(self.R_G_ref, dtype=np.float64) @ R_ref_Sp
         p_G_Sp = values[:, 3:] - R_G_Sp @ np.asarray(self.centre_Sp, dtype=np.float64)
         active = (t >= self.active_s[0]) & (t <= self.active_s[1])

@@ -46,6 +46,7 @@ from handctl.body.skeleton import (
     upper_arm_rotation,
 )
 from handctl.errors import ConfigError
+from handctl.geometry.rotations import rotation_angle, rotation_from_rotvec, rotvec_from_rotation
 from handctl.sim.hand_motion import FingerSpec, HandMotionStyle, library_track
 from handctl.sim.hand_postures import HAND_LIMITS, HAND_POSES, SELF_OCCLUDING_POSES
 from handctl.sim.motion import (
@@ -380,13 +381,11 @@ def npose_body_angles(subject: Subject) -> FloatArray:
     """
     from scipy.optimize import least_squares
 
-    from handctl.geometry.quaternions import matrix_from_quaternion, quaternion_from_rotvec
-
     dev = subject.npose_deviation
 
     def target(key: str) -> FloatArray:
         v = np.asarray(dev.get(key, np.zeros(3)), dtype=np.float64)
-        return np.asarray(matrix_from_quaternion(quaternion_from_rotvec(v)))
+        return rotation_from_rotvec(v)
 
     def fit(build: Callable[[FloatArray], FloatArray], R: FloatArray, n: int) -> FloatArray:
         sol = least_squares(lambda x: (build(x) - R).ravel(), np.zeros(n), xtol=1e-12)
@@ -808,16 +807,7 @@ def _board_facing(board: AprilTagBoard) -> tuple[FloatArray, FloatArray, FloatAr
     return flat, flat.mean(axis=0), M.T
 
 
-def _rotvec_matrix(v: FloatArray) -> FloatArray:
-    from handctl.geometry.quaternions import matrix_from_quaternion, quaternion_from_rotvec
-
-    return np.asarray(matrix_from_quaternion(quaternion_from_rotvec(np.asarray(v, float))))
-
-
 def _apriltag_script(ctx: _Context) -> Motion:
-    from handctl.geometry.quaternions import quaternion_from_matrix, rotvec_from_quaternion
-    from handctl.geometry.rotations import rotation_angle
-
     board = ctx.board
     if board is None:
         from handctl.sim.apriltag_board import default_board
@@ -858,8 +848,8 @@ def _apriltag_script(ctx: _Context) -> Motion:
             tilt = _BOARD_TILT_RAD * np.sqrt(rng.uniform())
             roll = rng.uniform(-_BOARD_ROLL_RAD, _BOARD_ROLL_RAD)
             R_Sc_Sp = (
-                _rotvec_matrix(tilt * np.array([np.cos(phi), np.sin(phi), 0.0]))
-                @ _rotvec_matrix(np.array([0.0, 0.0, roll]))
+                rotation_from_rotvec(tilt * np.array([np.cos(phi), np.sin(phi), 0.0]))
+                @ rotation_from_rotvec(np.array([0.0, 0.0, roll]))
                 @ R_face
             )
             z = rng.uniform(*_BOARD_DEPTH_M)
@@ -898,13 +888,13 @@ def _apriltag_script(ctx: _Context) -> Motion:
         if best is None:  # nothing fits from this head pose: hold the previous view
             R_G_Sp, c_G = (R_G_ref, p_G_A_view + R_G_Sc_view @ np.array([0.0, 0.0, 0.5]))
             if keys:
-                R_G_Sp = R_G_ref @ _rotvec_matrix(keys[-1][:3])
+                R_G_Sp = R_G_ref @ rotation_from_rotvec(keys[-1][:3])
                 c_G = keys[-1][3:]
         else:
             R_G_Sp, c_G = best
         orientations.append(R_G_Sp)
         heads.append(head_q)
-        rv = rotvec_from_quaternion(quaternion_from_matrix(R_G_ref.T @ R_G_Sp))
+        rv = rotvec_from_rotation(R_G_ref.T @ R_G_Sp)
         keys.append(np.concatenate([rv, c_G]))
         # The right hand holds the board's right edge: the wrist a hand's breadth beside and a
         # little behind it (the arm stretches towards it where the board is beyond reach).

@@ -48,7 +48,7 @@ from handctl.geometry import (
     quaternion_canonical,
     quaternion_from_axis_angle,
     quaternion_from_matrix,
-    quaternion_from_rotvec,
+    rotation_from_rotvec,
     rotation_x,
     rotation_z,
 )
@@ -106,7 +106,7 @@ def _random_rotation(rng: np.random.Generator, angle: float) -> np.ndarray:
 
 def _small_rotation(rng: np.random.Generator, std_rad: float) -> np.ndarray:
     """Rotation (3, 3) with rotation-vector components N(0, std_rad²)."""
-    return matrix_from_quaternion(quaternion_from_rotvec(std_rad * rng.standard_normal(3)))
+    return rotation_from_rotvec(std_rad * rng.standard_normal(3))
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:

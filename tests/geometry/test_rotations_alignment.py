@@ -13,9 +13,11 @@ from handctl.geometry import (
     kabsch,
     rotation_angle,
     rotation_from_centered,
+    rotation_from_rotvec,
     rotation_x,
     rotation_y,
     rotation_z,
+    rotvec_from_rotation,
     skew,
     wrap_angle,
 )
@@ -25,6 +27,24 @@ SEEDS = st.integers(min_value=0, max_value=2**32 - 1)
 
 def random_rotations(seed: int, n: int) -> np.ndarray:
     return Rotation.random(n, random_state=seed).as_matrix()
+
+
+@settings(max_examples=30, deadline=None)
+@given(SEEDS)
+def test_exp_and_log_of_so3_match_scipy_and_invert(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    axis = rng.standard_normal((5, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    v = axis * rng.uniform(0.0, np.pi - 1e-6, (5, 1))
+    v[0] = 1e-12 * axis[0]  # near the identity
+    R = rotation_from_rotvec(v)
+    np.testing.assert_allclose(R, Rotation.from_rotvec(v).as_matrix(), atol=1e-12)
+    np.testing.assert_allclose(rotvec_from_rotation(R), v, atol=1e-9)
+    # Angles past pi come back as the same rotation the short way round.
+    long = axis[1] * (2 * np.pi - 0.5)
+    np.testing.assert_allclose(
+        rotvec_from_rotation(rotation_from_rotvec(long)), -0.5 * axis[1], atol=1e-9
+    )
 
 
 def test_elementary_rotations_follow_right_hand_rule() -> None:
