@@ -226,8 +226,8 @@ def merge(
         None,
         "--motion-icvl",
         help="ICVL folder whose sequences tell the training takes' motions apart for the "
-        "selections (takes played with sim.fingers=icvl:DIR); not needed with --ridges and "
-        "--mean-weight.",
+        "selections (takes played with sim.fingers=icvl:DIR); default: regions of pose space "
+        "(the motion library's takes).",
     ),
     no_cache: bool = typer.Option(False, "--no-cache", help="Recompute the folders' caches."),
     report: Path | None = typer.Option(

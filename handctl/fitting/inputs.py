@@ -43,6 +43,7 @@ __all__ = [
     "CAMERA_LATENCY_NS",
     "GLOVE_LATENCY_NS",
     "MOTION_MATCH_RAD",
+    "POSE_REGIONS",
     "TRAINING_PREFIX",
     "check_training_subject",
     "common_artifacts",
@@ -54,6 +55,7 @@ __all__ = [
     "load_track",
     "motion_library",
     "motion_sequence",
+    "pose_regions",
     "read_artifacts",
     "through_time",
     "training_inputs",
@@ -377,6 +379,38 @@ def motion_library(icvl_dir: Path | None) -> list[np.ndarray]:
         )
     seqs = icvl_sequences(Path(icvl_dir))
     return [smooth_finger_frames(seqs[name]) for name in sorted(seqs)]
+
+
+POSE_REGIONS = 2
+"""Regions of pose space :func:`pose_regions` splits the training poses into."""
+
+
+def pose_regions(
+    inputs: list[dict[str, Any]], k: int = POSE_REGIONS, seed: int = 0
+) -> list[np.ndarray]:
+    """The training users' true hand poses split into ``k`` regions of pose space, each region's
+    poses in the place of one sequence of :func:`motion_library`.
+
+    For takes whose fingers do not replay a few fixed sequences (the in-package motion library,
+    ``sim.fingers=library``: each user strings its own draws of the library's sequences
+    together), the selections' "motion the fit has not seen" is a region of pose space the fit
+    has not seen: k-means (k-means++ start, ``seed``) over the 21 angles of every finite true
+    pose, so :func:`motion_sequence` puts each frame in its own pose's region. Leaving one region
+    out asks more of a fit than new users on the same library would; the real held-out motion
+    is ICVL's (``sim.fingers=icvl:DIR``, ``benchmarks/bench_heldout_users.py``).
+
+    Raises
+    ------
+    ConfigError
+        Fewer than ``k`` distinct poses.
+    """
+    from scipy.cluster.vq import kmeans2
+
+    poses = np.concatenate([inp["truth"][np.isfinite(inp["truth"]).all(axis=1)] for inp in inputs])
+    if len(np.unique(poses, axis=0)) < k:
+        raise ConfigError(f"the pose regions need {k} distinct true poses at least")
+    _, label = kmeans2(poses, k, minit="++", seed=np.random.default_rng(seed))
+    return [poses[label == r] for r in range(k) if np.any(label == r)]
 
 
 def motion_sequence(truth: np.ndarray, library: list[np.ndarray]) -> np.ndarray:

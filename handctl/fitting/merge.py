@@ -35,7 +35,7 @@ from handctl.fitting.inputs import (
     common_artifacts,
     fuse,
     label_motion,
-    motion_library,
+    pose_regions,
     through_time,
     training_inputs,
 )
@@ -340,7 +340,9 @@ def fit_merge(
     temporal : TemporalMergeParams, optional
         The temporal stage; skips its selection.
     library : list of ndarray, optional
-        Replaces :func:`~handctl.fitting.inputs.motion_library` (each (T, 21) rad).
+        The sequences the takes' fingers replay (:func:`~handctl.fitting.inputs.motion_library`
+        of the ICVL folder, each (T, 21) rad), for the selections' held-out motion; default:
+        :func:`~handctl.fitting.inputs.pose_regions` of the training poses.
     allow_dirty : bool
         Fit from a tree with uncommitted changes (the manifest says so).
     log : callable, optional
@@ -364,8 +366,9 @@ def fit_merge(
     inputs = training_inputs(folders, cache)
     say(f"read {len(inputs)} training users")
     if ridges is None or mean_weight is None:
-        # Both selections check on motion the fit did not see.
-        inputs = label_motion(inputs, motion_library(None) if library is None else library)
+        # Both selections check on motion the fit did not see: the ICVL sequences the takes
+        # replay when given, else regions of pose space (the motion library's takes).
+        inputs = label_motion(inputs, pose_regions(inputs) if library is None else library)
     if ridges is None:
         say("selecting the ridges (leave-one-motion-out)")
         try:

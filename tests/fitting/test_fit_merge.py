@@ -215,6 +215,23 @@ def test_select_ridges_holds_out_motion_not_just_users(
     )
     assert fitted["ridge_selection"]["ridge_recal"] == 30.0
     assert load_learned_merge(out).provenance["ridge_per_frame"]["recalibration"] == 30.0
+    # Without the sequences (library takes), regions of pose space stand in for them: here they
+    # are the two constructed motions, and the selection is the same.
+    regions = fit_inputs.pose_regions(inputs)
+    assert len(regions) == 2
+    for inp in inputs:
+        by_region = fit_inputs.motion_sequence(inp["truth"], regions)
+        assert len(np.unique(by_region)) == 2
+        # The same split as the sequences', up to the regions' order.
+        assert abs(np.corrcoef(by_region, inp["motion"])[0, 1]) > 0.99
+    plain = fit_merge(
+        train,
+        tmp_path / "plain.json",
+        cache=True,
+        temporal=TemporalMergeParams(bias_gain=0.0),
+        mean_weight=0.0,
+    )
+    assert plain["ridge_selection"]["ridge_recal"] == 30.0
 
 
 def test_novel_motion_scores_a_merge_on_the_motion_it_left_out(tmp_path: Path) -> None:
