@@ -397,7 +397,7 @@ def pose_regions(
     has not seen: k-means (k-means++ start, ``seed``) over the 21 angles of every finite true
     pose, so :func:`motion_sequence` puts each frame in its own pose's region. Leaving one region
     out asks more of a fit than new users on the same library would; the real held-out motion
-    is ICVL's (``sim.fingers=icvl:DIR``, ``benchmarks/bench_heldout_users.py``).
+    is ICVL's (``sim.fingers=icvl:DIR``; the held-out users' benchmark runs both).
 
     Raises
     ------
