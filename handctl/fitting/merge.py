@@ -381,6 +381,14 @@ def fit_merge(
         ridges = (selection["ridge_recal"], selection["ridge_merge"])
     else:
         selection = {"ridge_recal": ridges[0], "ridge_merge": ridges[1], "grid": "given"}
+    settings_how = {
+        "mean weight": "given (--mean-weight)"
+        if mean_weight is not None
+        else "on held-out training users and motion (select_settings)",
+        "temporal stage": "given (--temporal)"
+        if temporal is not None
+        else "on held-out training users (select_settings)",
+    }
     if mean_weight is None or temporal is None:
         say("selecting the mean weight and the temporal stage (held-out users and motion)")
         picked = select_settings(
@@ -413,10 +421,7 @@ def fit_merge(
         "ridge_selection": "leave-one-motion-out over training users (select_ridges)"
         if selection["grid"] != "given"
         else "given (--ridges)",
-        "settings_selection": "mean weight on held-out training users and motion, temporal "
-        "stage on held-out training users (select_settings)"
-        if settings_grid != "given"
-        else "given",
+        "settings_selection": "; ".join(f"{k} {v}" for k, v in settings_how.items()),
     }
     learned = dataclasses.replace(stage, provenance=prov, temporal=temporal)
     learned.save(out)

@@ -312,6 +312,10 @@ def test_select_settings_carries_a_per_user_glove_bias_it_can_see(
     assert learned.temporal is not None and learned.temporal.to_dict() == fitted["temporal"]
     assert learned.provenance["mean_weight"] == fitted["mean_weight"] == 0.0
     assert len(fitted["settings_selection"]) == len(grid)  # the weight was given
+    assert learned.provenance["settings_selection"] == (
+        "mean weight given (--mean-weight); temporal stage on held-out training users "
+        "(select_settings)"
+    )
     held_out = user("eval-9600", 20, 0.15)
     report = bench.demo_accuracy([held_out], learned, load_error_model(), cache=True)
     local = report["users"][0]["local"]
