@@ -491,7 +491,9 @@ def hand_axes(track: DepthTrack, mask: np.ndarray, alpha_min: float) -> FloatArr
 
 def _wrist_data(
     track: DepthTrack, alpha_min: float
-) -> tuple[np.ndarray, FloatArray, FloatArray, dict[str, int]]:
+) -> tuple[np.ndarray, FloatArray, FloatArray, dict[str, int], np.ndarray]:
+    """Times, wrist centres, their α and the counts of the usable frames, and which frames of
+    the track those are (:func:`usable_wrist_frames`)."""
     mask, counts = usable_wrist_frames(track, alpha_min=alpha_min)
     if not mask.any():
         raise CalibrationError(
@@ -502,7 +504,7 @@ def _wrist_data(
     wrist = np.asarray(track.joints_Sc, dtype=np.float64)[mask][:, list(WRIST_NODES), :]
     alpha = np.asarray(track.alpha, dtype=np.float64)[mask][:, list(WRIST_NODES)]
     t = np.asarray(track.log_time_ns, dtype=np.int64)[mask]
-    return t, wrist.mean(axis=1), alpha.mean(axis=1), counts
+    return t, wrist.mean(axis=1), alpha.mean(axis=1), counts, mask
 
 
 def _lag_residual(H: FloatArray, z: FloatArray, w: FloatArray) -> float:
@@ -558,7 +560,7 @@ def estimate_camera_lag(
     """
     if not (max_lag_s > 0 and 0 < step_s <= max_lag_s):
         raise ShapeError(f"lag grid needs 0 < step_s <= max_lag_s, got {step_s}, {max_lag_s}")
-    t_cam, z, alpha, _ = _wrist_data(track, alpha_min)
+    t_cam, z, alpha, _, _ = _wrist_data(track, alpha_min)
     if t_cam.shape[0] < 10:
         raise CalibrationError(
             f"only {t_cam.shape[0]} usable wrist positions: too few to estimate the camera lag"
@@ -632,10 +634,9 @@ def segment_measurements(
     lag = float(lag_s)
     if not math.isfinite(lag):
         raise ShapeError(f"lag_s must be finite, got {lag_s}")
-    t_cam, z, alpha, counts = _wrist_data(track, alpha_min)
+    t_cam, z, alpha, counts, mask = _wrist_data(track, alpha_min)
     t = t_cam - round(lag * _NS)
     H = chain_matrices(imus, mounts, R_Sh_Sc, R_G_Bt, t)
-    mask, _ = usable_wrist_frames(track, alpha_min=alpha_min)  # the frames of _wrist_data
     return SegmentMeasurements(t, z, H, alpha, lag, counts, hand_axes(track, mask, alpha_min))
 
 
