@@ -21,13 +21,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal, Protocol, runtime_checkable
 
+import numpy as np
 from numpy.typing import ArrayLike
 
 from handctl.errors import ConfigError, ShapeError
 from handctl.fusion.error_model import load_error_model
 from handctl.fusion.learned_merge import load_learned_merge
 from handctl.fusion.temporal import TemporalMergeParams
-from handctl.geometry.checks import FloatArray, check_shape
+from handctl.geometry.checks import FloatArray
 from handctl.geometry.rotations import wrap_angle
 
 __all__ = ["MERGES", "AlphaMerge", "Merge", "merge_for"]
@@ -115,10 +116,11 @@ class AlphaMerge:
         alpha_angle: ArrayLike,
         chain: ArrayLike | None = None,
     ) -> tuple[FloatArray, FloatArray]:
-        """See :meth:`Merge.merge` (``chain`` is not read)."""
-        g = check_shape(glove, (21,), "glove")
-        a = check_shape(alpha_angle, (21,), "alpha_angle")
-        return g + a * wrap_angle(check_shape(depth, (21,), "depth") - g), a
+        """See :meth:`Merge.merge` (``chain`` is not read; the inputs are the fusion's own,
+        already checked)."""
+        g = np.asarray(glove, dtype=np.float64)
+        a = np.asarray(alpha_angle, dtype=np.float64)
+        return g + a * wrap_angle(np.asarray(depth, dtype=np.float64) - g), a
 
     def glove_input(self, model: Any) -> Any:
         """``model`` itself."""
