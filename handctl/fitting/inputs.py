@@ -18,9 +18,10 @@ Which users a fit may use (:func:`training_inputs`):
   ``train-0300`` to ``train-0347`` against 0.103 on six held-out users), so a merge fitted there
   trusts depth too much and every selection checked there promises more than new users get.
 
-Every simulated user's fingers play excerpts of the same few sequences
-(:func:`motion_library`), so the selections check on motion a fit has not seen
-(:func:`motion_sequence` tells which sequence a frame plays).
+The selections check on motion a fit has not seen: :func:`motion_sequence` tells which
+sequence of :func:`motion_library` a frame plays (ICVL-driven takes, whose users all replay
+the same few sequences), or which region of :func:`pose_regions` its pose lies in (the motion
+library's takes).
 
 Not from the paper, which fits its models once on its own captures.
 """
@@ -357,8 +358,8 @@ def motion_library(icvl_dir: Path | None) -> list[np.ndarray]:
 
     The trajectories the simulated rig follows with ``sim.fingers=icvl:DIR``
     (:func:`handctl.sim.scenarios.smooth_finger_frames` of
-    :func:`handctl.sim.icvl.icvl_sequences`), from ``icvl_dir``. In ICVL-driven takes (those the
-    shipped models were fitted on) every simulated subject, training or held out, moves its
+    :func:`handctl.sim.icvl.icvl_sequences`), from ``icvl_dir``. In ICVL-driven takes every
+    simulated subject, training or held out, moves its
     fingers through excerpts of these few sequences, so a model fitted on training subjects has
     seen the held-out subjects' poses: :func:`motion_sequence` lets a fit be checked on motion
     it has not seen. There is no default folder: nothing the product does looks beside the

@@ -174,9 +174,9 @@ def select_ridges(inputs: list[dict[str, Any]]) -> dict[str, Any]:
     comes; the pair with the lowest mean wins. The glove counts because it is the engine's
     output whenever depth has no pose (out of view, occluded): where two pairs merge alike, the
     one with the better glove is the better tracker.
-    Held-out motion, not just held-out users, because every simulated user plays the same few
-    ICVL sequences: a fit checked on the same poses rewards memorising them (a recalibration
-    that helps there makes the glove worse on the other sequence).
+    Held-out motion, not just held-out users: a fit checked on poses it was fitted on rewards
+    memorising them (a recalibration that helps there makes the glove worse elsewhere), and in
+    ICVL-driven takes every user replays the same few sequences.
     """
     folds = motion_folds(inputs)
     table = []
@@ -244,7 +244,7 @@ def select_settings(
     users is added to its score on motion the fit did not see (:func:`_novel_motion_score`;
     needs ``motion`` in every input, :func:`motion_sequence`, when there is more than one weight
     to choose from), and the lowest sum wins. On held-out users alone the weight looks better
-    than it is: every simulated user plays the same two ICVL sequences.
+    than it is: they move through poses the fit has seen.
 
     Returns ``mean_weight``, ``temporal``, the scored ``grid`` (weight x temporal setting, held-out
     users) and ``weights`` (per weight: its best held-out-user score, its novel-motion score
