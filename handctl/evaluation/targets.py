@@ -270,7 +270,7 @@ def _mounting(s: Mapping[str, Any], location: str) -> float | None:
     return refined if refined is not None else number(get(s, "npose_deg", location))
 
 
-def _npose(location: str) -> Target:
+def _mounting_target(location: str) -> Target:
     where = location.replace("_", " ")
 
     def detail(s: Mapping[str, Any]) -> str:
@@ -346,9 +346,9 @@ TARGETS: tuple[Target, ...] = (
         title="Clear frames judged confident",
         what="Share of frames with the hand fully in view where the depth pose is trusted.",
     ),
-    _npose("head"),
-    _npose("upper_arm"),
-    _npose("forearm"),
+    _mounting_target("head"),
+    _mounting_target("upper_arm"),
+    _mounting_target("forearm"),
     Target(
         "calibration",
         "camera-to-IMU rotation error",
