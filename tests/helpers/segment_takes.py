@@ -27,7 +27,7 @@ from handctl.geometry.quaternions import (
     quaternion_from_matrix,
     quaternion_from_rotvec,
 )
-from handctl.geometry.rotations import rotation_x, rotation_z
+from handctl.geometry.rotations import rotation_from_rotvec, rotation_x, rotation_z
 from handctl.perception.track import DepthTrack
 
 NS = 1_000_000_000
@@ -161,7 +161,7 @@ def synthetic_take(
     hand_rng = np.random.default_rng(seed + 10_000)
     p_H = forward_kinematics(np.zeros(21), default_hand_shape())
     p_H = p_H - p_H[list(WRIST_NODES)].mean(axis=0)
-    jitter = np.stack([small_rotation(hand_rng, np.radians(hand_noise_deg)) for _ in range(n)])
+    jitter = rotation_from_rotvec(np.radians(hand_noise_deg) * hand_rng.standard_normal((n, 3)))
     R_Sc_H = np.einsum("nji,njk->nik", R_G_Sc, R_cam["hand"]) @ jitter
     joints = np.einsum("nij,kj->nki", R_Sc_H, p_H) + noisy[:, None, :]
     log = t_cam + lag_s + jitter_s * rng.standard_normal(n)
