@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -48,10 +49,17 @@ _BIG = ("sessions/calibration.mcap", "sessions/apriltag.mcap", "report/fused.mca
 
 
 def make_user(out: Path, user: str, fingers: str, keep_takes: bool) -> str | None:
-    """The user's demo folder (kept when its report is there); the error message, or None."""
+    """The user's demo folder (kept when its run finished); the error message, or None.
+
+    ``demo.json`` is the demo's last write: a folder without it is the remains of a run that was
+    stopped (its report may be there, its side-tuned glove not yet) and is made again.
+    """
     folder = out / user
-    if (folder / "report" / "metrics.json").is_file():
+    if (folder / "demo.json").is_file() and (folder / "report" / "metrics.json").is_file():
         return None
+    if folder.exists():
+        print(f"{user}: an unfinished run's folder, made again", file=sys.stderr, flush=True)
+        shutil.rmtree(folder)
     t0 = time.perf_counter()
     try:
         run_demo(folder, subject=user, fingers=fingers)
