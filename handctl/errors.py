@@ -38,10 +38,16 @@ class CalibrationError(HandctlError):
     exit_code = 5
 
 
-class ShapeError(HandctlError, ValueError):
-    """An array argument has the wrong shape, dtype or non-finite values."""
+class ShapeError(ValueError):
+    """An array argument has the wrong shape, dtype or non-finite values.
 
-    exit_code = 6
+    A programming error, not a :class:`HandctlError`: the caller passed arrays the function's
+    docstring rules out, so the CLI keeps the traceback. Code that reads a user's file or
+    device and checks what it read through a ``check_*`` validator turns the ShapeError into
+    the user error it is (for example ``SessionFormatError``). Other bad arguments are plain
+    ``ValueError`` (a value out of range) or ``TypeError`` (an object of the wrong kind); the
+    strict config loader reports either as a ``ConfigError`` naming the key.
+    """
 
 
 class DatasetError(HandctlError):

@@ -250,7 +250,7 @@ class HandShape:
             raise ShapeError(f"palm_centre_m must have shape (3,), got {palm.shape}")
         width = float(check_finite(self.wrist_width_m, "wrist_width_m"))
         if width <= 0.0:
-            raise ShapeError(f"wrist_width_m must be positive, got {width}")
+            raise ValueError(f"wrist_width_m must be positive, got {width}")
         for name, arr in (
             ("bone_lengths_m", bones),
             ("base_offsets_m", offsets),
@@ -338,14 +338,16 @@ def hand_shape_from_anthropometry(
     Raises
     ------
     ShapeError
-        If ``hand_length_m`` is not between 0.05 and 0.5 m (a millimetre value, say) or
-        ``spread`` is negative or 0.3 and above.
+        Arrays of the wrong shape or with non-finite values.
+    ValueError
+        ``hand_length_m`` not between 0.05 and 0.5 m (a millimetre value, say), or ``spread``
+        negative or 0.3 and above.
     """
     hl = float(check_finite(hand_length_m, "hand_length_m"))
     if not 0.05 <= hl <= 0.5:
         raise ShapeError(f"hand_length_m must be in metres (0.05-0.5), got {hl}")
     if not 0.0 <= spread < 0.3:
-        raise ShapeError(f"spread must be in [0, 0.3), got {spread}")
+        raise ValueError(f"spread must be in [0, 0.3), got {spread}")
     bones = (
         np.array(
             [[HAND_BONE_RATIOS["thumb"][k] for k in ("metacarpal", "proximal", "distal")]]

@@ -74,9 +74,9 @@ class SegmentLengths:
                 v = float(value)
             except (TypeError, ValueError) as exc:
                 msg = f"segment length {f.name} must be a number, got {value!r}"
-                raise ShapeError(msg) from exc
+                raise ValueError(msg) from exc
             if not np.isfinite(v) or v <= 0.0:
-                raise ShapeError(f"segment length {f.name} must be positive and finite, got {v}")
+                raise ValueError(f"segment length {f.name} must be positive and finite, got {v}")
             object.__setattr__(self, f.name, v)
 
     def as_array(self) -> FloatArray:
@@ -142,7 +142,7 @@ def _lengths_array(lengths: SegmentLengths | ArrayLike) -> FloatArray:
     if arr.ndim < 1 or arr.shape[-1] != 6:
         raise ShapeError(f"lengths must have shape (..., 6), got {arr.shape}")
     if np.any(arr <= 0.0):
-        raise ShapeError("lengths must be positive")
+        raise ValueError("lengths must be positive")
     return arr
 
 

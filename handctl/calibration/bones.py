@@ -283,13 +283,13 @@ def calibrate_bones(
     CalibrationError
         A bone measured in fewer than ``min_frames`` confident frames (the count found and the
         count needed are in the message).
-    ShapeError
+    ValueError
         ``min_alpha`` outside [0, 1] or ``min_frames`` below 1.
     """
     if not 0.0 <= min_alpha <= 1.0:
-        raise ShapeError(f"min_alpha must be in [0, 1], got {min_alpha}")
+        raise ValueError(f"min_alpha must be in [0, 1], got {min_alpha}")
     if min_frames < 1:
-        raise ShapeError(f"min_frames must be at least 1, got {min_frames}")
+        raise ValueError(f"min_frames must be at least 1, got {min_frames}")
     base = default_hand_shape() if template is None else template
     usable = _usable_frames(track)
     joints = np.asarray(track.joints_Sc, float)[usable]

@@ -15,7 +15,6 @@ import math
 
 import numpy as np
 
-from handctl.errors import ShapeError
 from handctl.geometry.checks import FloatArray
 
 __all__ = [
@@ -44,7 +43,7 @@ def knot_times(t_span_ns: tuple[int, int], spacing_s: float | None) -> np.ndarra
     """
     start, end = t_span_ns
     if spacing_s is not None and not spacing_s > 0:
-        raise ShapeError(f"heading knot spacing must be None or > 0 s, got {spacing_s}")
+        raise ValueError(f"heading knot spacing must be None or > 0 s, got {spacing_s}")
     n = 1
     if spacing_s is not None and end > start:
         n = max(1, math.ceil((end - start) / 1e9 / spacing_s)) + 1

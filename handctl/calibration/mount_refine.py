@@ -96,7 +96,7 @@ from handctl.calibration.segments import (
     smooth_orientations,
 )
 from handctl.calibration.streams import ImuTrack
-from handctl.errors import CalibrationError, ShapeError
+from handctl.errors import CalibrationError
 from handctl.geometry.checks import FloatArray, check_rotation_matrix
 from handctl.geometry.rotations import rotation_from_rotvec, rotation_z
 
@@ -355,11 +355,11 @@ def hinge_times(
 
     Raises
     ------
-    ShapeError
+    ValueError
         A non-positive rate or a negative turn.
     """
     if not (rate_hz > 0 and min_turn_deg >= 0):
-        raise ShapeError("hinge rate_hz must be > 0 and min_turn_deg >= 0")
+        raise ValueError("hinge rate_hz must be > 0 and min_turn_deg >= 0")
     t0 = max(int(upper_arm.t_ns[0]), int(forearm.t_ns[0]))
     t1 = min(int(upper_arm.t_ns[-1]), int(forearm.t_ns[-1]))
     if t1 <= t0:
@@ -473,12 +473,12 @@ def refine_mounts(
         and hinge_std_deg > 0
         and wrist_std_deg > 0
     ):
-        raise ShapeError(
+        raise ValueError(
             "mount_std_deg, heading_std_deg, hinge_std_deg, wrist_std_deg must be > 0 and "
             "max_frames >= 30"
         )
     if not ((heading_knot_s is None or heading_knot_s > 0) and heading_walk_deg_per_sqrt_s > 0):
-        raise ShapeError("heading_knot_s must be None or > 0, heading_walk_deg_per_sqrt_s > 0")
+        raise ValueError("heading_knot_s must be None or > 0, heading_walk_deg_per_sqrt_s > 0")
     idx = np.unique(np.linspace(0, n_all - 1, min(n_all, max_frames)).round().astype(int))
     m = measurements.select(idx)
     R_B_S = {

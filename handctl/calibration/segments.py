@@ -112,7 +112,7 @@ class WristNoise:
     def __post_init__(self) -> None:
         s = np.asarray(self.sigma_m, dtype=np.float64)
         if s.shape != (3,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
-            raise ShapeError(f"WristNoise.sigma_m must be 3 positive numbers, got {self.sigma_m}")
+            raise ValueError(f"WristNoise.sigma_m must be 3 positive numbers, got {self.sigma_m}")
 
     def covariance(self, alpha: ArrayLike) -> FloatArray:
         """Measurement covariances Σ for frames with wrist confidence ``alpha``.
@@ -318,7 +318,7 @@ class SegmentMeasurements:
                 f"; got {t.shape}, {z.shape}, {H.shape}, {a.shape}"
             )
         if np.any(a <= 0) or np.any(a > 1):
-            raise ShapeError("alpha_wrist must lie in (0, 1]")
+            raise ValueError("alpha_wrist must lie in (0, 1]")
         object.__setattr__(self, "t_ns", t.astype(np.int64))
         object.__setattr__(self, "z_Sc", z)
         object.__setattr__(self, "H", H)
@@ -559,7 +559,7 @@ def estimate_camera_lag(
         Without usable frames, or with too few (< 10) to fit six lengths against a lag.
     """
     if not (max_lag_s > 0 and 0 < step_s <= max_lag_s):
-        raise ShapeError(f"lag grid needs 0 < step_s <= max_lag_s, got {step_s}, {max_lag_s}")
+        raise ValueError(f"lag grid needs 0 < step_s <= max_lag_s, got {step_s}, {max_lag_s}")
     t_cam, z, alpha, _, _ = _wrist_data(track, alpha_min)
     if t_cam.shape[0] < 10:
         raise CalibrationError(
@@ -710,15 +710,15 @@ class SegmentFilter:
         if P.shape != (6, 6):
             raise ShapeError(f"prior_cov must have shape (6, 6), got {P.shape}")
         if not np.allclose(P, P.T, rtol=1e-9, atol=1e-15):
-            raise ShapeError("prior_cov must be symmetric")
+            raise ValueError("prior_cov must be symmetric")
         try:
             np.linalg.cholesky(P)
         except np.linalg.LinAlgError:
-            raise ShapeError("prior_cov must be positive definite") from None
+            raise ValueError("prior_cov must be positive definite") from None
         if np.any(x <= 0):
-            raise ShapeError("prior_mean must be positive")
+            raise ValueError("prior_mean must be positive")
         if not (process_std_m >= 0 and gate_chi2 > 0 and max_updates >= 1 and min_length_m > 0):
-            raise ShapeError(
+            raise ValueError(
                 "SegmentFilter needs process_std_m >= 0, gate_chi2 > 0, max_updates >= 1 and "
                 "min_length_m > 0"
             )
@@ -784,7 +784,7 @@ class SegmentFilter:
         try:
             cho = np.linalg.cholesky(S)
         except np.linalg.LinAlgError:
-            raise ShapeError("innovation covariance is not positive definite") from None
+            raise np.linalg.LinAlgError("innovation covariance is not positive definite") from None
         u = np.linalg.solve(cho, y)
         if float(u @ u) > self.gate_chi2:
             self._P = P  # time still passed

@@ -100,7 +100,7 @@ class GloveInfo:
         """The INFO payload (``INFO_PAYLOAD_SIZE`` bytes)."""
         serial = self.serial_number.encode("ascii")
         if len(serial) > 16:
-            raise ShapeError(f"serial_number has at most 16 ASCII characters, got {serial!r}")
+            raise ValueError(f"serial_number has at most 16 ASCII characters, got {serial!r}")
         major, minor, patch = self.firmware
         return _INFO.pack(
             major, minor, patch, 0, self.channels, 0,
@@ -160,13 +160,13 @@ class Frame:
     def channels(self) -> np.ndarray:
         """The channel values of a SAMPLE frame, shape (C,), float32, device units."""
         if self.type != FrameType.SAMPLE:
-            raise ShapeError(f"frame type {self.type:#04x} is not a SAMPLE frame")
+            raise ValueError(f"frame type {self.type:#04x} is not a SAMPLE frame")
         return np.frombuffer(self.payload, dtype="<f4").astype(np.float32)
 
     def info(self) -> GloveInfo:
         """The content of an INFO frame."""
         if self.type != FrameType.INFO:
-            raise ShapeError(f"frame type {self.type:#04x} is not an INFO frame")
+            raise ValueError(f"frame type {self.type:#04x} is not an INFO frame")
         return GloveInfo.from_payload(self.payload)
 
 
@@ -195,9 +195,9 @@ def encode_frame(
         At most 65535 bytes.
     """
     if not 0 <= frame_type <= 0xFF:
-        raise ShapeError(f"frame type must be a byte, got {frame_type}")
+        raise ValueError(f"frame type must be a byte, got {frame_type}")
     if not 0 <= device_time_us < 2**64:
-        raise ShapeError(f"device_time_us must fit in uint64, got {device_time_us}")
+        raise ValueError(f"device_time_us must fit in uint64, got {device_time_us}")
     if len(payload) > 0xFFFF:
         raise ShapeError(f"payload has at most 65535 bytes, got {len(payload)}")
     head = _HEADER.pack(
@@ -255,7 +255,7 @@ class FrameDecoder:
 
     def __init__(self, max_payload: int = MAX_PAYLOAD) -> None:
         if not 0 <= max_payload <= 0xFFFF:
-            raise ShapeError(f"max_payload must be in [0, 65535], got {max_payload}")
+            raise ValueError(f"max_payload must be in [0, 65535], got {max_payload}")
         self.max_payload = max_payload
         self._buf = bytearray()
         self._skipping = False

@@ -101,7 +101,7 @@ def _intrinsics(rs: Any, info: CameraInfoSample) -> Any:
     elif info.distortion_model in ("plumb_bob", "rational_polynomial", ""):
         intr.model = rs.distortion.brown_conrady if any(d) else rs.distortion.none
     else:
-        raise ShapeError(
+        raise ValueError(
             f"distortion model {info.distortion_model!r} has no librealsense equivalent"
         )
     intr.coeffs = (d + [0.0] * 5)[:5]
@@ -169,13 +169,13 @@ class RealSenseBagWriter:
         overwrite: bool = False,
     ) -> None:
         if not isinstance(depth_info, CameraInfoSample):
-            raise ShapeError("depth_info must be a CameraInfoSample")
+            raise TypeError("depth_info must be a CameraInfoSample")
         if color_info is not None and not isinstance(color_info, CameraInfoSample):
-            raise ShapeError("color_info must be a CameraInfoSample or None")
+            raise TypeError("color_info must be a CameraInfoSample or None")
         if not depth_scale_m > 0:
-            raise ShapeError(f"depth_scale_m must be > 0, got {depth_scale_m}")
+            raise ValueError(f"depth_scale_m must be > 0, got {depth_scale_m}")
         if not 0 < fps <= 1000:
-            raise ShapeError(f"fps must be in (0, 1000] Hz, got {fps}")
+            raise ValueError(f"fps must be in (0, 1000] Hz, got {fps}")
         self.path = Path(path)
         self.depth_info = depth_info
         self.color_info = color_info
@@ -304,12 +304,12 @@ class RealSenseBagWriter:
         rs = self._rs
         stamp_ns = int(stamp_ns)
         if self._last is not None and stamp_ns <= self._last:
-            raise ShapeError(
+            raise ValueError(
                 f"stamps must increase: {stamp_ns} ns after {self._last} ns ({self.path.name})"
             )
         raw = self._raw_depth(depth_mm)
         if (rgb is None) != (self.color_info is None):
-            raise ShapeError("rgb is required with a colour stream and refused without one")
+            raise ValueError("rgb is required with a colour stream and refused without one")
         if self._pace:
             self._wait_for(stamp_ns)
         t_ms = stamp_ns * 1e-6
@@ -343,7 +343,7 @@ class RealSenseBagWriter:
             return np.ascontiguousarray(depth)
         raw = np.rint(depth.astype(np.float64) * units_per_mm)
         if raw.max(initial=0.0) > 65535:
-            raise ShapeError(
+            raise ValueError(
                 f"depth up to {int(depth.max())} mm does not fit 16 bits at "
                 f"{self.depth_scale_m} m per unit"
             )
@@ -406,7 +406,7 @@ def write_bag(
         Further :class:`RealSenseBagWriter` options (``depth_scale_m``, ``fps``, ...).
     """
     if (rgb is None) != (color_info is None):
-        raise ShapeError("rgb and color_info go together")
+        raise ValueError("rgb and color_info go together")
     stamps = [int(s) for s in stamps_ns]
     frames = list(depth_mm)
     colours = None if rgb is None else list(rgb)
@@ -454,7 +454,7 @@ def bag_from_session(
     from handctl.session.samples import ColorImage, DepthImage
 
     if max_frames is not None and max_frames < 1:
-        raise ShapeError(f"max_frames must be >= 1, got {max_frames}")
+        raise ValueError(f"max_frames must be >= 1, got {max_frames}")
     reader = session if isinstance(session, SessionReader) else SessionReader(session)
     own = reader is not session
     try:

@@ -121,9 +121,9 @@ class GloveEmulator(SerialEmulator):
     ) -> None:
         super().__init__(path, faults, baudrate=baudrate)
         if not 0 < rate_hz <= 2000:
-            raise ShapeError(f"rate_hz must be in (0, 2000], got {rate_hz}")
+            raise ValueError(f"rate_hz must be in (0, 2000], got {rate_hz}")
         if not 1 <= channels <= 256:
-            raise ShapeError(f"channels must be in [1, 256], got {channels}")
+            raise ValueError(f"channels must be in [1, 256], got {channels}")
         if abs(clock_drift_ppm) >= 1000:
             raise ShapeError(f"clock_drift_ppm must be below 1000 in size, got {clock_drift_ppm}")
         self.source = source or synthetic_glove_source(channels)

@@ -57,7 +57,7 @@ class SampledSignal:
                 f"and {self.values.shape}"
             )
         if np.any(np.diff(self.t_s) <= 0):
-            raise ShapeError("sample times must increase strictly")
+            raise ValueError("sample times must increase strictly")
 
     def bracket(self, t_s: float) -> tuple[int, int, float]:
         """Indices of the samples around ``t_s`` and the weight of the second, in [0, 1]."""

@@ -243,7 +243,7 @@ class PerceptionRecords:
         if np.asarray(self.joints_Sc).shape != (n, j, 3):
             raise ShapeError(f"joints_Sc must have shape ({n}, {j}, 3)")
         if (self.truth_joints_Sc is None) != (self.view_state is None):
-            raise ShapeError("truth_joints_Sc and view_state are given together or not at all")
+            raise ValueError("truth_joints_Sc and view_state are given together or not at all")
         if self.truth_joints_Sc is not None:
             if np.asarray(self.truth_joints_Sc).shape != (n, j, 3):
                 raise ShapeError(f"truth_joints_Sc must have shape ({n}, {j}, 3)")

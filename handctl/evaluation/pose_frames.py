@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from handctl.body.hand import FINGERS, JOINT_NAMES, JOINT_PARENTS, JOINTS
-from handctl.errors import DatasetError
+from handctl.errors import ConfigError, DatasetError
 from handctl.evaluation.depth_dataset import CONFIDENT_ALPHA, surface_checks, surface_summary
 from handctl.geometry.camera import CameraIntrinsics
 
@@ -126,16 +126,18 @@ def parse_intrinsics(text: str, shape: tuple[int, int]) -> CameraIntrinsics:
 
     Raises
     ------
-    ShapeError
+    ConfigError
         Not four numbers, or focal lengths that are not positive.
     """
-    from handctl.errors import ShapeError
 
     try:
         fx, fy, cx, cy = (float(v) for v in text.split(","))
     except ValueError:
-        raise ShapeError(f"intrinsics must be fx,fy,cx,cy in px, got {text!r}") from None
-    return CameraIntrinsics(shape[1], shape[0], fx, fy, cx, cy)
+        raise ConfigError(f"intrinsics must be fx,fy,cx,cy in px, got {text!r}") from None
+    try:
+        return CameraIntrinsics(shape[1], shape[0], fx, fy, cx, cy)
+    except ValueError as exc:
+        raise ConfigError(f"intrinsics {text!r}: {exc}") from None
 
 
 def draw_overlay(depth_mm: np.ndarray, pose: DepthPose, intrinsics: CameraIntrinsics) -> np.ndarray:

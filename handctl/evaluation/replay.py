@@ -16,7 +16,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from handctl.errors import HandctlError, SessionFormatError
+from handctl.errors import HandctlError, SessionFormatError, ShapeError
 from handctl.evaluation.perception import NO_TRUTH, PerceptionRecords
 from handctl.geometry.camera import CameraIntrinsics
 from handctl.perception.track import (
@@ -138,7 +138,7 @@ def replay_perception(
         t0 = time.perf_counter()
         try:
             pose = estimator.estimate(frame.depth_mm, intr, None)
-        except HandctlError as exc:
+        except (HandctlError, ShapeError) as exc:  # the session's frame, not the caller's
             raise SessionFormatError(
                 f"{path.name}, depth frame at {frame.log_time_ns} ns: {exc}"
             ) from None

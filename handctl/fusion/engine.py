@@ -70,7 +70,7 @@ from handctl.body.hand import (
     WRIST_NODES,
     HandShape,
 )
-from handctl.errors import ConfigError, HandctlError, ShapeError
+from handctl.errors import ConfigError, HandctlError, SessionFormatError, ShapeError
 from handctl.fusion.global_ekf import (
     LOCATIONS,
     BodyCalibration,
@@ -242,16 +242,16 @@ class FusionSetup:
 
     def __post_init__(self) -> None:
         if not isinstance(self.calibration, BodyCalibration):
-            raise ShapeError("FusionSetup.calibration must be a BodyCalibration")
+            raise TypeError("FusionSetup.calibration must be a BodyCalibration")
         if not isinstance(self.hand_shape, HandShape):
             raise ShapeError("FusionSetup.hand_shape must be a HandShape")
         if not hasattr(self.glove_model, "predict"):
-            raise ShapeError("FusionSetup.glove_model must have a predict(readings) method")
+            raise TypeError("FusionSetup.glove_model must have a predict(readings) method")
         if not (
             hasattr(self.depth_estimator, "estimate_batch")
             or hasattr(self.depth_estimator, "estimate")
         ):
-            raise ShapeError("FusionSetup.depth_estimator must have estimate_batch or estimate")
+            raise TypeError("FusionSetup.depth_estimator must have estimate_batch or estimate")
 
 
 @dataclass(frozen=True, eq=False)
@@ -365,7 +365,7 @@ class FusionEngine:
 
     def __init__(self, setup: FusionSetup) -> None:
         if not isinstance(setup, FusionSetup):
-            raise ShapeError(f"setup must be a FusionSetup, got {type(setup).__name__}")
+            raise TypeError(f"setup must be a FusionSetup, got {type(setup).__name__}")
         self._setup = setup
         p = setup.params
         self._latencies = p.latencies
@@ -439,11 +439,13 @@ class FusionEngine:
 
         Raises
         ------
-        ShapeError
-            A sample of the wrong type for its topic, or a log time that is not an integer.
+        TypeError
+            A log time that is not an integer.
+        SessionFormatError
+            A sample of the wrong type for its topic.
         """
         if not isinstance(log_time_ns, int | np.integer) or isinstance(log_time_ns, bool):
-            raise ShapeError(f"log_time_ns must be an integer (ns), got {log_time_ns!r}")
+            raise TypeError(f"log_time_ns must be an integer (ns), got {log_time_ns!r}")
         log = int(log_time_ns)
         self._push_no += 1
         if self._depth_due_ns is not None and log > self._depth_due_ns:
@@ -631,7 +633,9 @@ class FusionEngine:
             return
         widths = {r.channels.shape for r in readings}
         if len(widths) != 1:
-            raise ShapeError(f"glove readings with differing channel counts {sorted(widths)}")
+            raise SessionFormatError(
+                f"glove readings with differing channel counts {sorted(widths)}"
+            )
         for r in readings:
             r.ready_push = self._push_no
         self._pending_glove = []
@@ -818,7 +822,7 @@ def _estimate(est: Any, images: list[np.ndarray], intrinsics: CameraIntrinsics) 
 
 def _typed(sample: Any, cls: type, topic: str) -> Any:
     if not isinstance(sample, cls):
-        raise ShapeError(f"{topic} carries {cls.__name__}, got {type(sample).__name__}")
+        raise SessionFormatError(f"{topic} carries {cls.__name__}, got {type(sample).__name__}")
     return sample
 
 

@@ -155,7 +155,7 @@ class AngleErrorModel:
             or edges[0] != 0.0
             or edges[-1] != 1.0
         ):
-            raise ShapeError("alpha_edges must increase strictly from 0 to 1")
+            raise ValueError("alpha_edges must increase strictly from 0 to 1")
         n_bins = edges.size - 1
         for name in (
             "glove_var",
@@ -176,17 +176,17 @@ class AngleErrorModel:
         edges.setflags(write=False)
         object.__setattr__(self, "alpha_edges", edges)
         if self.alpha_reduction not in ("min", "mean", "product"):
-            raise ShapeError(
+            raise ValueError(
                 f"alpha_reduction must be 'min', 'mean' or 'product', got {self.alpha_reduction!r}"
             )
         if self.ambiguous_finger not in ("glove", "alpha"):
-            raise ShapeError(
+            raise ValueError(
                 f"ambiguous_finger must be 'glove' or 'alpha', got {self.ambiguous_finger!r}"
             )
         if np.any((self.weight < 0.0) | (self.weight > 1.0)):
-            raise ShapeError("weight must lie in [0, 1]")
+            raise ValueError("weight must lie in [0, 1]")
         if np.any(self.glove_var < 0.0) or np.any(self.depth_var < 0.0):
-            raise ShapeError("variances must be >= 0")
+            raise ValueError("variances must be >= 0")
 
     @property
     def n_bins(self) -> int:
@@ -211,7 +211,7 @@ class AngleErrorModel:
         """
         a = check_shape(alpha_angle, (N_ANGLES,), "alpha_angle")
         if np.any((a < 0.0) | (a > 1.0)):
-            raise ShapeError("alpha_angle must lie in [0, 1]")
+            raise ValueError("alpha_angle must lie in [0, 1]")
         # Knots at (0, 0) and at the bin centres: an angle whose joints have no confidence is
         # the glove's; beyond the last centre the weight is held.
         xs = np.concatenate(([0.0], 0.5 * (self.alpha_edges[:-1] + self.alpha_edges[1:])))
@@ -300,9 +300,8 @@ class AngleErrorModel:
         Raises
         ------
         ConfigError
-            Not an error model of this format, or for other angles.
-        ShapeError
-            Tables of the wrong shape or with bad values.
+            Not an error model of this format, or for other angles, or tables of the wrong
+            shape or with bad values.
         """
         if data.get("format") != ERROR_MODEL_FORMAT:
             raise ConfigError(f"not a {ERROR_MODEL_FORMAT!r} table (format {data.get('format')!r})")
@@ -324,10 +323,8 @@ class AngleErrorModel:
             )
         except KeyError as exc:
             raise ConfigError(f"error model lacks {exc.args[0]!r}") from None
-        except ValueError as exc:
-            if isinstance(exc, ShapeError):
-                raise
-            raise ShapeError(f"error model tables are malformed: {exc}") from None
+        except (TypeError, ValueError) as exc:  # ShapeError too: a file's tables, not a bug
+            raise ConfigError(f"error model tables are malformed: {exc}") from None
 
     def save(self, path: str | Path) -> Path:
         """Write the model as JSON; returns the path."""
@@ -469,7 +466,9 @@ def fit_error_model(
     Raises
     ------
     ShapeError
-        Mismatched shapes, α outside [0, 1], or no usable frame.
+        Mismatched shapes or no usable frame.
+    ValueError
+        α outside [0, 1] or an unknown objective.
     """
     g = check_shape(glove, (N_ANGLES,), "glove").reshape(-1, N_ANGLES)
     d = np.asarray(depth, dtype=np.float64).reshape(-1, N_ANGLES)
@@ -485,9 +484,9 @@ def fit_error_model(
         raise ShapeError("no frame with finite depth angles and α to fit an error model on")
     g, d, t, a = g[keep], d[keep], t[keep], a[keep]
     if np.any((a < 0.0) | (a > 1.0)):
-        raise ShapeError("alpha_angle must lie in [0, 1]")
+        raise ValueError("alpha_angle must lie in [0, 1]")
     if objective not in ("variance", "absolute"):
-        raise ShapeError(f"objective must be 'variance' or 'absolute', got {objective!r}")
+        raise ValueError(f"objective must be 'variance' or 'absolute', got {objective!r}")
     edges = np.asarray(alpha_edges, dtype=np.float64)
     n_bins = edges.size - 1
     eg, ed = wrap_angle(g - t), wrap_angle(d - t)

@@ -121,7 +121,7 @@ def _location_index(location: str) -> int:
     try:
         return LOCATIONS.index(location)
     except ValueError:
-        raise ShapeError(f"IMU location must be one of {LOCATIONS}, got {location!r}") from None
+        raise ValueError(f"IMU location must be one of {LOCATIONS}, got {location!r}") from None
 
 
 # -- inputs ------------------------------------------------------------------------------------
@@ -163,7 +163,7 @@ class BodyCalibration:
 
     def __post_init__(self) -> None:
         if not isinstance(self.segments, SegmentLengths):
-            raise ShapeError(
+            raise TypeError(
                 f"segments must be a SegmentLengths, got {type(self.segments).__name__}"
             )
         for name in ("R_Bh_Sh", "R_Bu_Su", "R_Bf_Sf", "R_Sh_Sc", "R_G_Bt"):
@@ -287,7 +287,7 @@ def _unit_quaternion(value: ArrayLike, name: str) -> FloatArray:
     q = _vector(value, 4, name)
     norm = math.sqrt(float(q @ q))
     if norm < 1e-6:
-        raise ShapeError(f"{name} must have non-zero norm")
+        raise ValueError(f"{name} must have non-zero norm")
     return q / norm
 
 
@@ -329,11 +329,11 @@ class ImuReadings:
 
     def __post_init__(self) -> None:
         if not isinstance(self.t_ns, int | np.integer) or isinstance(self.t_ns, bool):
-            raise ShapeError(f"t_ns must be an integer (ns), got {self.t_ns!r}")
+            raise TypeError(f"t_ns must be an integer (ns), got {self.t_ns!r}")
         object.__setattr__(self, "t_ns", int(self.t_ns))
         for loc in LOCATIONS:
             if not isinstance(getattr(self, loc), ImuReading):
-                raise ShapeError(f"ImuReadings.{loc} must be an ImuReading")
+                raise TypeError(f"ImuReadings.{loc} must be an ImuReading")
 
     def as_dict(self) -> dict[str, ImuReading]:
         """``{location: reading}`` in :data:`LOCATIONS` order."""
@@ -364,9 +364,9 @@ def _alpha(alpha: float) -> float:
     try:
         a = float(alpha)
     except (TypeError, ValueError) as exc:
-        raise ShapeError(f"alpha must be a number in [0, 1], got {alpha!r}") from exc
+        raise ValueError(f"alpha must be a number in [0, 1], got {alpha!r}") from exc
     if not 0.0 <= a <= 1.0:
-        raise ShapeError(f"alpha must be in [0, 1], got {a}")
+        raise ValueError(f"alpha must be in [0, 1], got {a}")
     return a
 
 
@@ -592,13 +592,13 @@ class GlobalEkf:
 
     def __init__(self, calibration: BodyCalibration, noise: EkfNoise, initial: ImuReadings) -> None:
         if not isinstance(calibration, BodyCalibration):
-            raise ShapeError(
+            raise TypeError(
                 f"calibration must be a BodyCalibration, got {type(calibration).__name__}"
             )
         if not isinstance(noise, EkfNoise):
-            raise ShapeError(f"noise must be an EkfNoise, got {type(noise).__name__}")
+            raise TypeError(f"noise must be an EkfNoise, got {type(noise).__name__}")
         if not isinstance(initial, ImuReadings):
-            raise ShapeError(f"initial must be ImuReadings, got {type(initial).__name__}")
+            raise TypeError(f"initial must be ImuReadings, got {type(initial).__name__}")
         self._calibration = calibration
         self._noise = noise
         c = calibration
@@ -946,10 +946,10 @@ class GlobalEkf:
         GlobalEstimate
         """
         if not isinstance(t_ns, int | np.integer) or isinstance(t_ns, bool):
-            raise ShapeError(f"t_ns must be an integer (ns), got {t_ns!r}")
+            raise TypeError(f"t_ns must be an integer (ns), got {t_ns!r}")
         dt_ns = int(t_ns) - self._t_ns
         if dt_ns < 0:
-            raise ShapeError(
+            raise ValueError(
                 f"samples must be time-ordered: t_ns {int(t_ns)} is before the filter's "
                 f"{self._t_ns}"
             )
@@ -957,11 +957,11 @@ class GlobalEkf:
         self._t_ns = int(t_ns)
         for location, reading in (imu or {}).items():
             if not isinstance(reading, ImuReading):
-                raise ShapeError(f"imu[{location!r}] must be an ImuReading")
+                raise TypeError(f"imu[{location!r}] must be an ImuReading")
             self.update_imu(location, reading.q_G_S, reading.gyro_S)
         accepted = None
         if camera is not None:
             if not isinstance(camera, CameraReading):
-                raise ShapeError("camera must be a CameraReading")
+                raise TypeError("camera must be a CameraReading")
             accepted = self.update_camera(camera.p_Sc, camera.alpha).accepted
         return GlobalEstimate(self._t_ns, self.p_Sc, self._P[:3, :3].copy(), accepted)

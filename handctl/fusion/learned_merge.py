@@ -118,7 +118,7 @@ def _angles(x: ArrayLike, name: str) -> FloatArray:
     try:
         arr = np.asarray(x, dtype=np.float64)
     except (TypeError, ValueError):
-        raise ShapeError(f"{name} must be numeric angles") from None
+        raise ValueError(f"{name} must be numeric angles") from None
     if arr.ndim < 1 or arr.shape[-1] != N_ANGLES:
         raise ShapeError(f"{name} must have shape (..., {N_ANGLES}), got {arr.shape}")
     return arr
@@ -154,7 +154,7 @@ def merge_features(glove: ArrayLike, depth: ArrayLike, alpha_angle: ArrayLike) -
             f"{g.shape}, {d.shape}, {a.shape}"
         )
     if np.any((a < 0.0) | (a > 1.0)):
-        raise ShapeError("alpha_angle must lie in [0, 1]")
+        raise ValueError("alpha_angle must lie in [0, 1]")
     if not np.isfinite(g).all():
         raise ShapeError("glove angles must be finite")
     if not np.isfinite(d[a > 0]).all():
@@ -195,7 +195,7 @@ def chain_disagreement(
             f"{N_JOINTS}), got {d.shape}, {g.shape}, {a.shape}"
         )
     if np.any((a < 0.0) | (a > 1.0)):
-        raise ShapeError("alpha_joint must lie in [0, 1]")
+        raise ValueError("alpha_joint must lie in [0, 1]")
     if not np.isfinite(g).all():
         raise ShapeError("glove joints must be finite")
     if not np.isfinite(d[a > 0]).all():
@@ -269,15 +269,15 @@ class LearnedMerge:
             raise ShapeError(f"glove_kinds must be non-empty strings, got {self.glove_kinds!r}")
         object.__setattr__(self, "glove_kinds", kinds)
         if self.alpha_reduction not in ("min", "mean", "product"):
-            raise ShapeError(
+            raise ValueError(
                 f"alpha_reduction must be 'min', 'mean' or 'product', got {self.alpha_reduction!r}"
             )
         if self.ambiguous_finger not in ("glove", "alpha"):
-            raise ShapeError(
+            raise ValueError(
                 f"ambiguous_finger must be 'glove' or 'alpha', got {self.ambiguous_finger!r}"
             )
         if self.temporal is not None and not isinstance(self.temporal, TemporalMergeParams):
-            raise ShapeError(
+            raise TypeError(
                 f"temporal must be TemporalMergeParams or None, got {type(self.temporal).__name__}"
             )
 
@@ -334,7 +334,7 @@ class LearnedMerge:
             1e-6 rad or the angle has no confidence).
         """
         if chain is None:
-            raise ShapeError("a learned merge needs the chain features (chain_disagreement)")
+            raise ValueError("a learned merge needs the chain features (chain_disagreement)")
         g = check_shape(glove, (N_ANGLES,), "glove")
         a = np.asarray(alpha_angle, dtype=np.float64)
         corr = _features(g, depth, a, chain) @ self.merge_weights
@@ -415,7 +415,7 @@ class RecalibratedGlove:
 
     def __init__(self, model: Any, merge: LearnedMerge) -> None:
         if not hasattr(model, "predict"):
-            raise ShapeError("RecalibratedGlove needs a model with a predict(readings) method")
+            raise ValueError("RecalibratedGlove needs a model with a predict(readings) method")
         self.model = model
         self.merge = merge
 
@@ -468,9 +468,9 @@ def _lad(X: FloatArray, Y: FloatArray, ridge: float, mean_weight: float = 0.0) -
 
 def _check_weights(ridge: float, mean_weight: float) -> None:
     if not ridge > 0:
-        raise ShapeError(f"ridge must be > 0, got {ridge}")
+        raise ValueError(f"ridge must be > 0, got {ridge}")
     if not mean_weight >= 0:
-        raise ShapeError(f"mean_weight must be >= 0, got {mean_weight}")
+        raise ValueError(f"mean_weight must be >= 0, got {mean_weight}")
 
 
 def _fit_rows(*arrays: ArrayLike, names: Sequence[str]) -> list[FloatArray]:

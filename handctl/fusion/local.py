@@ -187,12 +187,12 @@ class LocalFusionParams:
             )
             object.__setattr__(self, "merge", error_model)
         if not isinstance(self.merge, Merge):
-            raise ShapeError(
+            raise TypeError(
                 "merge must be a Merge (AlphaMerge, AngleErrorModel, LearnedMerge), got "
                 f"{type(self.merge).__name__}"
             )
         if not 0.0 < self.alignment_weight_floor <= 1.0:
-            raise ShapeError(
+            raise ValueError(
                 f"alignment_weight_floor must lie in (0, 1], got {self.alignment_weight_floor}"
             )
 
@@ -351,7 +351,7 @@ def angle_alpha(alpha: ArrayLike, how: Literal["min", "mean", "product"] = "min"
         return np.prod(np.where(ANGLE_DEPENDENCIES, dep, 1.0), axis=-1)
     if how == "mean":
         return (a @ ANGLE_DEPENDENCIES.T) / ANGLE_DEPENDENCIES.sum(axis=1)
-    raise ShapeError(f"how must be 'min', 'mean' or 'product', got {how!r}")
+    raise ValueError(f"how must be 'min', 'mean' or 'product', got {how!r}")
 
 
 def _ambiguity_batch(alpha: FloatArray) -> tuple[NDArray[np.bool_], NDArray[np.bool_]]:
@@ -379,7 +379,7 @@ def _fallback_pose(
     R: ArrayLike | None, p: ArrayLike | None, n: int
 ) -> tuple[FloatArray, FloatArray, bool]:
     if (R is None) != (p is None):
-        raise ShapeError("fallback_R_Sc_H and fallback_p_Sc_H must be given together")
+        raise ValueError("fallback_R_Sc_H and fallback_p_Sc_H must be given together")
     if R is None or p is None:
         return np.broadcast_to(np.eye(3), (n, 3, 3)), np.zeros((n, 3)), False
     R_arr = check_rotation_matrix(R, "fallback_R_Sc_H", atol=1e-5)
@@ -453,8 +453,9 @@ def fuse_local_batch(
     Raises
     ------
     ShapeError
-        On wrong shapes, non-finite glove angles or α, α outside [0, 1], or a ``shape`` that is
-        not a :class:`HandShape`.
+        On wrong shapes, or non-finite glove angles or α.
+    ValueError
+        α outside [0, 1], or depth joints without their α.
     """
     prm = LocalFusionParams() if params is None else params
     if not isinstance(shape, HandShape):
@@ -472,12 +473,12 @@ def fuse_local_batch(
         if d.shape != (n, N_JOINTS, 3):
             raise ShapeError(f"joints_Sc must have shape ({n}, {N_JOINTS}, 3), got {d.shape}")
         if alpha is None:
-            raise ShapeError("alpha is required with joints_Sc")
+            raise ValueError("alpha is required with joints_Sc")
         a = check_shape(alpha, (N_JOINTS,), "alpha")
         if a.shape != (n, N_JOINTS):
             raise ShapeError(f"alpha must have shape ({n}, {N_JOINTS}), got {a.shape}")
         if np.any((a < 0.0) | (a > 1.0)):
-            raise ShapeError("alpha must lie in [0, 1]")
+            raise ValueError("alpha must lie in [0, 1]")
         finite = np.isfinite(d).all(axis=-1)
         a = np.where(finite, a, 0.0)
         fa_auto, ha_auto = _ambiguity_batch(a)

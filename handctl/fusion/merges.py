@@ -24,7 +24,7 @@ from typing import Any, ClassVar, Literal, Protocol, runtime_checkable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from handctl.errors import ConfigError, ShapeError
+from handctl.errors import ConfigError
 from handctl.fusion.error_model import load_error_model
 from handctl.fusion.learned_merge import load_learned_merge
 from handctl.fusion.temporal import TemporalMergeParams
@@ -101,11 +101,11 @@ class AlphaMerge:
 
     def __post_init__(self) -> None:
         if self.alpha_reduction not in ("min", "mean", "product"):
-            raise ShapeError(
+            raise ValueError(
                 f"alpha_reduction must be 'min', 'mean' or 'product', got {self.alpha_reduction!r}"
             )
         if self.ambiguous_finger not in ("glove", "alpha"):
-            raise ShapeError(
+            raise ValueError(
                 f"ambiguous_finger must be 'glove' or 'alpha', got {self.ambiguous_finger!r}"
             )
 

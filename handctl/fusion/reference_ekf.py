@@ -23,7 +23,6 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import ArrayLike
 
-from handctl.errors import ShapeError
 from handctl.fusion.global_ekf import (
     LOCATIONS,
     STATE_DIM,
@@ -214,7 +213,7 @@ class ReferenceEkf:
         """Propagate by ``dt_s`` seconds: ``x <- f(x)``, ``P <- F P F^T + Q``."""
         dt = float(dt_s)
         if dt < 0:
-            raise ShapeError(f"dt_s must be >= 0, got {dt}")
+            raise ValueError(f"dt_s must be >= 0, got {dt}")
         self.t_ns += round(dt * 1e9)
         if dt == 0:
             return

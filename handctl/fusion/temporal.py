@@ -122,7 +122,7 @@ class TemporalMerge:
     def __init__(self, params: TemporalMergeParams | None = None) -> None:
         self._params = TemporalMergeParams() if params is None else params
         if not isinstance(self._params, TemporalMergeParams):
-            raise ShapeError(
+            raise TypeError(
                 f"params must be TemporalMergeParams, got {type(self._params).__name__}"
             )
         self._t_ns: int | None = None
@@ -174,19 +174,21 @@ class TemporalMerge:
         Raises
         ------
         ShapeError
-            On wrong shapes, non-finite angles where they are used, or time going backwards.
+            On wrong shapes or non-finite angles where they are used.
+        ValueError
+            Time going backwards, or depth without its α.
         """
         prm = self._params
         g = _row(glove, "glove")
         m = _row(merged, "merged")
         if self._t_ns is not None and t_ns < self._t_ns:
-            raise ShapeError(f"frames must come in time order: {t_ns} ns after {self._t_ns} ns")
+            raise ValueError(f"frames must come in time order: {t_ns} ns after {self._t_ns} ns")
         self._t_ns = t_ns
         if depth is None:
             return g + self.offset
         d = np.asarray(depth, dtype=np.float64)
         if depth_alpha is None:
-            raise ShapeError("depth_alpha is required with depth")
+            raise ValueError("depth_alpha is required with depth")
         a = np.asarray(depth_alpha, dtype=np.float64)
         if d.shape != (N_ANGLES,) or a.shape != (N_ANGLES,):
             raise ShapeError("depth and depth_alpha must both have shape (21,)")

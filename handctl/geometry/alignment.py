@@ -125,7 +125,9 @@ def kabsch(
     Raises
     ------
     ShapeError
-        On mismatched shapes, fewer than 3 pairs, NaN, or bad weights.
+        On mismatched shapes, fewer than 3 pairs, or NaN.
+    ValueError
+        Negative weights, or weights that sum to zero.
     """
     a, b = _pair(points_a, points_b, min_points=3)
     n = a.shape[-2]
@@ -136,10 +138,10 @@ def kabsch(
         if w.ndim < 1 or w.shape[-1] != n:
             raise ShapeError(f"weights must have shape (..., {n}), got {w.shape}")
         if np.any(w < 0.0):
-            raise ShapeError("weights must be non-negative")
+            raise ValueError("weights must be non-negative")
         total = w.sum(axis=-1, keepdims=True)
         if np.any(total <= 0.0):
-            raise ShapeError("weights must have a positive sum")
+            raise ValueError("weights must have a positive sum")
         w = w / total
     ca = np.einsum("...n,...nk->...k", w, a)
     cb = np.einsum("...n,...nk->...k", w, b)

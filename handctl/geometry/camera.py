@@ -46,9 +46,9 @@ class CameraIntrinsics:
 
     def __post_init__(self) -> None:
         if self.width <= 0 or self.height <= 0:
-            raise ShapeError(f"image size must be positive, got {self.width}x{self.height}")
+            raise ValueError(f"image size must be positive, got {self.width}x{self.height}")
         if not (self.fx > 0 and self.fy > 0):
-            raise ShapeError(f"focal lengths must be positive, got fx={self.fx} fy={self.fy}")
+            raise ValueError(f"focal lengths must be positive, got fx={self.fx} fy={self.fy}")
         if not (np.isfinite(self.cx) and np.isfinite(self.cy)):
             raise ShapeError(f"principal point must be finite, got ({self.cx}, {self.cy})")
 
@@ -142,7 +142,7 @@ class CameraIntrinsics:
         Pixel edges, not centres, are kept aligned, so ``cx' = factor (cx + 0.5) - 0.5``.
         """
         if factor <= 0:
-            raise ShapeError(f"scale factor must be positive, got {factor}")
+            raise ValueError(f"scale factor must be positive, got {factor}")
         return CameraIntrinsics(
             width=round(self.width * factor),
             height=round(self.height * factor),

@@ -128,8 +128,9 @@ def check_quaternion(
     Raises
     ------
     ShapeError
-        On a wrong shape, a non-finite value, a (near-)zero norm, or (``normalize=False``) a
-        norm other than one.
+        On a wrong shape or a non-finite value.
+    ValueError
+        A (near-)zero norm, or (``normalize=False``) a norm other than one.
     """
     arr = check_shape(q, (4,), name)
     norm = np.linalg.norm(arr, axis=-1, keepdims=True)
@@ -139,7 +140,7 @@ def check_quaternion(
         return arr / norm
     worst = float(np.max(np.abs(norm - 1.0))) if norm.size else 0.0
     if worst > atol:
-        raise ShapeError(f"{name} must have unit norm, got |norm - 1| = {worst:.3g}")
+        raise ValueError(f"{name} must have unit norm, got |norm - 1| = {worst:.3g}")
     return arr
 
 
@@ -162,14 +163,16 @@ def check_rotation_matrix(R: ArrayLike, name: str = "R", atol: float = 1e-6) -> 
     Raises
     ------
     ShapeError
-        On a wrong shape, a non-finite value, or a matrix that is not a proper rotation.
+        On a wrong shape or a non-finite value.
+    ValueError
+        A matrix that is not a proper rotation.
     """
     arr = check_shape(R, (3, 3), name)
     if arr.size == 0:
         return arr
     ortho = float(np.max(np.abs(np.swapaxes(arr, -1, -2) @ arr - np.eye(3))))
     if ortho > atol:
-        raise ShapeError(f"{name} must be orthonormal, got max |R^T R - I| = {ortho:.3g}")
+        raise ValueError(f"{name} must be orthonormal, got max |R^T R - I| = {ortho:.3g}")
     det = float(np.max(np.abs(np.linalg.det(arr) - 1.0)))
     if det > atol:
         raise ShapeError(f"{name} must have determinant +1 (a rotation, not a reflection)")

@@ -181,7 +181,7 @@ def quaternion_from_scipy(rot: Rotation) -> FloatArray:
     from scipy.spatial.transform import Rotation
 
     if not isinstance(rot, Rotation):
-        raise ShapeError(f"rot must be a scipy Rotation, got {type(rot).__name__}")
+        raise TypeError(f"rot must be a scipy Rotation, got {type(rot).__name__}")
     return _from_scipy_order(np.asarray(rot.as_quat(), dtype=np.float64))
 
 
@@ -262,7 +262,7 @@ def quaternion_from_axis_angle(axis: ArrayLike, angle: ArrayLike) -> FloatArray:
     axis = check_points(axis, "axis")
     n = np.linalg.norm(axis, axis=-1, keepdims=True)
     if np.any(n < 1e-12):
-        raise ShapeError("axis must be non-zero")
+        raise ValueError("axis must be non-zero")
     a = check_finite(angle, "angle")[..., None]
     unit = axis / n
     half = a / 2.0
@@ -366,9 +366,9 @@ def angular_velocity_from_quaternions(
     if t.shape != (q.shape[0],):
         raise ShapeError(f"t_s must have shape ({q.shape[0]},), got {t.shape}")
     if np.any(np.diff(t) <= 0.0):
-        raise ShapeError("t_s must be strictly increasing")
+        raise ValueError("t_s must be strictly increasing")
     if frame not in ("body", "global"):
-        raise ShapeError(f"frame must be 'body' or 'global', got {frame!r}")
+        raise ValueError(f"frame must be 'body' or 'global', got {frame!r}")
     idx = np.arange(q.shape[0])
     lo = np.maximum(idx - 1, 0)
     hi = np.minimum(idx + 1, q.shape[0] - 1)

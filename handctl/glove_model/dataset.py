@@ -97,7 +97,7 @@ class GloveData:
         t = np.asarray(self.log_time_ns)
         s = np.asarray(self.session_index)
         if tuple(self.angle_names) != ANGLE_NAMES:
-            raise ShapeError("angle_names must be handctl.body.ANGLE_NAMES in that order")
+            raise ValueError("angle_names must be handctl.body.ANGLE_NAMES in that order")
         for name, arr, shape in (
             ("angles", a, (n, N_ANGLES)),
             ("weights", w, (n, N_ANGLES)),
@@ -107,7 +107,7 @@ class GloveData:
             if arr.shape != shape:
                 raise ShapeError(f"{name} must have shape {shape}, got {arr.shape}")
         if not (np.issubdtype(t.dtype, np.integer) and np.issubdtype(s.dtype, np.integer)):
-            raise ShapeError("log_time_ns and session_index must be integers")
+            raise ValueError("log_time_ns and session_index must be integers")
         if n > 0 and (np.any(s < 0) or np.any(s >= len(self.sessions))):
             raise ShapeError(f"session_index must index the {len(self.sessions)} sessions")
         if np.any((w != 0) & ~np.isfinite(a)):
@@ -154,17 +154,17 @@ def concatenate(parts: Sequence[GloveData], provenance: dict[str, Any] | None = 
 
     Raises
     ------
-    ShapeError
+    ValueError
         No parts, or parts of different layouts or label sources.
     """
     if not parts:
-        raise ShapeError("nothing to concatenate")
+        raise ValueError("nothing to concatenate")
     first = parts[0]
     for p in parts[1:]:
         if p.layout != first.layout:
-            raise ShapeError("cannot join glove data of different channel layouts")
+            raise ValueError("cannot join glove data of different channel layouts")
         if p.label_source != first.label_source:
-            raise ShapeError(
+            raise ValueError(
                 f"cannot join {p.label_source} labels with {first.label_source} labels"
             )
     sessions: list[dict[str, Any]] = []
@@ -269,5 +269,5 @@ def read_glove_data(path: str | Path) -> GloveData:
             )
     except (OSError, KeyError, json.JSONDecodeError) as exc:
         raise SessionFormatError(f"{path.name} is not a readable glove dataset: {exc}") from None
-    except (ShapeError, ConfigError) as exc:
+    except (ValueError, TypeError, ConfigError) as exc:  # ShapeError is a ValueError
         raise SessionFormatError(f"{path.name}: {exc}") from None

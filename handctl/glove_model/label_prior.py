@@ -60,7 +60,7 @@ def _matrix(value: ArrayLike, name: str) -> FloatArray:
     if not np.isfinite(m).all() or not np.allclose(m, m.T, atol=1e-9):
         raise ShapeError(f"LabelPrior.{name} must be a finite symmetric matrix")
     if np.linalg.eigvalsh(m).min() <= 0.0:
-        raise ShapeError(f"LabelPrior.{name} must be positive definite")
+        raise ValueError(f"LabelPrior.{name} must be positive definite")
     return m
 
 
@@ -240,10 +240,12 @@ def fit_label_prior(
     Raises
     ------
     ShapeError
-        No data, wrong shapes, or too few labels of some angle.
+        Wrong shapes, or too few labels of some angle.
+    ValueError
+        No data.
     """
     if not true_angles or not label_errors:
-        raise ShapeError("fit_label_prior needs true angles and label errors")
+        raise ValueError("fit_label_prior needs true angles and label errors")
     A = np.concatenate([np.asarray(a, dtype=np.float64).reshape(-1, N_ANGLES) for a in true_angles])
     E = np.concatenate(
         [np.asarray(e, dtype=np.float64).reshape(-1, N_ANGLES) for e in label_errors]

@@ -174,11 +174,11 @@ def depth_angle_labels(
 
     Raises
     ------
-    ShapeError
+    ValueError
         ``min_alpha`` outside [0, 1].
     """
     if not 0.0 <= min_alpha <= 1.0:
-        raise ShapeError(f"min_alpha must be in [0, 1], got {min_alpha}")
+        raise ValueError(f"min_alpha must be in [0, 1], got {min_alpha}")
     joints_all = np.asarray(track.joints_Sc, float)
     finite = np.isfinite(joints_all).all(axis=(1, 2))
     usable = np.asarray(track.found, bool) & ~np.asarray(track.hand_ambiguous, bool) & finite
@@ -339,10 +339,12 @@ def pair_with_glove(
     Raises
     ------
     ShapeError
-        Arrays that do not fit, or a non-positive ``max_dt_s``.
+        Arrays that do not fit.
+    ValueError
+        A non-positive ``max_dt_s``.
     """
     if not max_dt_s > 0:
-        raise ShapeError(f"max_dt_s must be positive, got {max_dt_s}")
+        raise ValueError(f"max_dt_s must be positive, got {max_dt_s}")
     t, g = _check_glove(glove_t_ns, glove)
     n_ch = g.shape[1]
     if t.size == 0 or len(labels) == 0:
@@ -442,14 +444,14 @@ def estimate_glove_lag(
     if angles is not None:
         unknown = [a for a in angles if a not in ANGLE_INDEX]
         if unknown:
-            raise ShapeError(f"unknown angle names {unknown}")
+            raise ValueError(f"unknown angle names {unknown}")
         keep = np.zeros(N_ANGLES, bool)
         keep[[ANGLE_INDEX[a] for a in angles]] = True
         labels = AngleLabels(
             labels.log_time_ns, labels.angles, np.where(keep, labels.weight, 0.0), labels.source
         )
     if cands.ndim != 1 or cands.size < 3:
-        raise ShapeError("lags_s must hold at least 3 evenly spaced candidate lags")
+        raise ValueError("lags_s must hold at least 3 evenly spaced candidate lags")
     scores = np.empty(cands.size)
     for i, lag in enumerate(cands):
         X, Y, W = pair_with_glove(labels, glove_t_ns, glove, max_dt_s=max_dt_s, lag_s=lag)

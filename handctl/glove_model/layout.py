@@ -46,10 +46,10 @@ class GloveLayout:
     def __post_init__(self) -> None:
         names = tuple(str(n) for n in self.channel_names)
         if not names or len(set(names)) != len(names):
-            raise ShapeError("glove layout: channel names must be unique and not empty")
+            raise ValueError("glove layout: channel names must be unique and not empty")
         shape = tuple(int(v) for v in self.grid_shape)
         if len(shape) != 2 or min(shape) <= 0 or max(shape) > MAX_GRID_SIDE:
-            raise ShapeError(
+            raise ValueError(
                 f"glove layout: grid_shape must be two ints in [1, {MAX_GRID_SIDE}], got {shape}"
             )
         idx = np.asarray(self.grid_index)
@@ -60,9 +60,9 @@ class GloveLayout:
             )
         idx = idx.astype(np.intp)
         if np.any(idx < 0) or np.any(idx[:, 0] >= shape[0]) or np.any(idx[:, 1] >= shape[1]):
-            raise ShapeError(f"glove layout: a grid_index lies outside the {shape} grid")
+            raise ValueError(f"glove layout: a grid_index lies outside the {shape} grid")
         if len({(int(r), int(c)) for r, c in idx}) != len(names):
-            raise ShapeError("glove layout: two channels share a grid cell")
+            raise ValueError("glove layout: two channels share a grid cell")
         idx.setflags(write=False)
         object.__setattr__(self, "channel_names", names)
         object.__setattr__(self, "grid_shape", (shape[0], shape[1]))
@@ -170,13 +170,13 @@ class GloveLayout:
 
         Raises
         ------
-        ShapeError
-            ``names`` lacks one of this layout's channels.
+        SessionFormatError
+            ``names`` (a recording's glove channels) lacks one of this layout's channels.
         """
         pos = {n: i for i, n in enumerate(names)}
         missing = [n for n in self.channel_names if n not in pos]
         if missing:
-            raise ShapeError(f"glove channels missing: {', '.join(missing[:5])}")
+            raise SessionFormatError(f"glove channels missing: {', '.join(missing[:5])}")
         return np.array([pos[n] for n in self.channel_names], dtype=np.intp)
 
 

@@ -68,9 +68,9 @@ class GloveNetConfig:
             v = getattr(self, f.name)
             # The upper bound keeps a damaged sidecar from asking for gigabytes of weights.
             if not isinstance(v, int) or isinstance(v, bool) or not 0 < v <= MAX_WIDTH:
-                raise ShapeError(f"network.{f.name} must be an int in [1, {MAX_WIDTH}], got {v!r}")
+                raise ValueError(f"network.{f.name} must be an int in [1, {MAX_WIDTH}], got {v!r}")
         if self.post_kernel % 2 != 1:
-            raise ShapeError(f"network.post_kernel must be odd, got {self.post_kernel}")
+            raise ValueError(f"network.post_kernel must be odd, got {self.post_kernel}")
 
 
 def check_input(x: Any, n_channels: int) -> torch.Tensor:
@@ -88,11 +88,15 @@ def check_input(x: Any, n_channels: int) -> torch.Tensor:
     ShapeError
         Not a floating-point tensor of shape (N, C), or a non-finite reading (a NaN from a
         dropped channel would otherwise spread silently through every output angle).
+    TypeError
+        Not a torch tensor.
     """
     import torch
 
-    if not isinstance(x, torch.Tensor) or not torch.is_floating_point(x):
-        raise ShapeError(f"glove network input must be a float tensor, got {type(x).__name__}")
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"glove network input must be a float tensor, got {type(x).__name__}")
+    if not torch.is_floating_point(x):
+        raise ShapeError(f"glove network input must be a float tensor, got dtype {x.dtype}")
     if x.ndim != 2 or x.shape[1] != n_channels:
         raise ShapeError(f"glove network input must be (N, {n_channels}), got {tuple(x.shape)}")
     if not bool(torch.isfinite(x).all()):

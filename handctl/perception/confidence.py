@@ -150,7 +150,7 @@ class ConfidenceParams:
         ]
         for ok, msg in checks:
             if not ok:
-                raise ShapeError(f"ConfidenceParams: {msg}")
+                raise ValueError(f"ConfidenceParams: {msg}")
 
 
 @dataclass(frozen=True)
@@ -238,7 +238,7 @@ def alpha_from_kappa(kappa: float, k: float = DEFAULT_K) -> float:
         Normalisation threshold (the paper's 1000).
     """
     if not k > 0:
-        raise ShapeError(f"k must be positive, got {k!r}")
+        raise ValueError(f"k must be positive, got {k!r}")
     if not math.isfinite(kappa):
         return 0.0
     return 1.0 / math.sqrt(kappa / k) if kappa > k else 1.0
@@ -346,7 +346,7 @@ def _filter_stack(
 ) -> _Filtered:
     """Everything but Eq. 3-7 for a (N, H, W) stack, vectorised over the stack."""
     if not k > 0:
-        raise ShapeError(f"k must be positive, got {k!r}")
+        raise ValueError(f"k must be positive, got {k!r}")
     N, H, W = heatmaps.shape
     G = params.grid_px
     s = params.reference_px / G  # reference px per grid px
@@ -532,7 +532,7 @@ def _clusters(
         start = np.concatenate([[0], np.cumsum(n_c)[:-1]]).astype(np.intp)
         cluster = labels.ravel()[idx] + start[idx // (G * G)]
     else:
-        raise ShapeError(f"unknown DBSCAN method {method!r} (use 'grid' or 'sklearn')")
+        raise ValueError(f"unknown DBSCAN method {method!r} (use 'grid' or 'sklearn')")
 
     n_total = int(n_c.sum())
     f_cov = np.zeros(J)
@@ -648,7 +648,7 @@ def joint_confidences(
     """
     h = _check_heatmaps(heatmaps, 3)
     if h.shape[0] == 0:
-        raise ShapeError("heatmaps must hold at least one joint")
+        raise ValueError("heatmaps must hold at least one joint")
     feats = _features_batch(h, k, params or ConfidenceParams(), method)
     return np.array([f.alpha for f in feats], dtype=np.float64), feats
 

@@ -147,7 +147,7 @@ class HandCrop:
 def check_frame(depth_mm: np.ndarray, intrinsics: CameraIntrinsics) -> None:
     """Raise :class:`ShapeError` unless ``depth_mm`` is a uint16 frame of the camera's size."""
     if not isinstance(intrinsics, CameraIntrinsics):
-        raise ShapeError(f"intrinsics must be CameraIntrinsics, got {type(intrinsics).__name__}")
+        raise TypeError(f"intrinsics must be CameraIntrinsics, got {type(intrinsics).__name__}")
     if not isinstance(depth_mm, np.ndarray) or depth_mm.dtype != np.uint16:
         dtype = getattr(depth_mm, "dtype", type(depth_mm).__name__)
         raise ShapeError(f"depth image must be a uint16 array in mm, got {dtype}")

@@ -62,7 +62,7 @@ def footprint_offsets(eps: float) -> NDArray[np.intp]:
         Offsets ``(dr, dc)`` with ``hypot(dr, dc) <= eps``, in raster order.
     """
     if not np.isfinite(eps) or eps <= 0:
-        raise ShapeError(f"DBSCAN eps must be a positive number of pixels, got {eps!r}")
+        raise ValueError(f"DBSCAN eps must be a positive number of pixels, got {eps!r}")
     r = int(np.floor(eps))
     dr, dc = np.mgrid[-r : r + 1, -r : r + 1]
     # hypot, as the distance scikit-learn's neighbour search computes (sqrt of a sum of squares).
@@ -79,7 +79,7 @@ def _check_args(mask: np.ndarray, eps: float, min_samples: int) -> NDArray[np.bo
     if m.dtype != np.bool_:
         raise ShapeError(f"DBSCAN mask must be boolean, got dtype {m.dtype}")
     if int(min_samples) != min_samples or min_samples < 1:
-        raise ShapeError(f"DBSCAN min_samples must be a positive integer, got {min_samples!r}")
+        raise ValueError(f"DBSCAN min_samples must be a positive integer, got {min_samples!r}")
     footprint_offsets(eps)  # validates eps
     return m
 
@@ -298,7 +298,7 @@ def dbscan_mask(
     elif method == "sklearn":
         labels, n = _labels_sklearn(batch, eps, min_samples)
     else:
-        raise ShapeError(f"unknown DBSCAN method {method!r} (use 'grid' or 'sklearn')")
+        raise ValueError(f"unknown DBSCAN method {method!r} (use 'grid' or 'sklearn')")
     if single:
         return labels[0], n[0]
     return labels, n

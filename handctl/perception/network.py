@@ -126,8 +126,10 @@ def check_input(x: Any, input_size: int) -> None:
     """Raise :class:`ShapeError` unless ``x`` is a float tensor (B, 1, S, S)."""
     import torch
 
-    if not isinstance(x, torch.Tensor) or not torch.is_floating_point(x):
-        raise ShapeError(f"network input must be a float tensor, got {type(x).__name__}")
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"network input must be a float tensor, got {type(x).__name__}")
+    if not torch.is_floating_point(x):
+        raise ShapeError(f"network input must be a float tensor, got dtype {x.dtype}")
     if x.ndim != 4 or x.shape[1] != 1 or x.shape[2] != input_size or x.shape[3] != input_size:
         raise ShapeError(
             f"network input must have shape (B, 1, {input_size}, {input_size}), "

@@ -53,7 +53,7 @@ def intrinsics_from_info(info: CameraInfoSample) -> CameraIntrinsics:
             cx=float(K[0, 2]),
             cy=float(K[1, 2]),
         )
-    except HandctlError as exc:
+    except ValueError as exc:  # ShapeError too: the session's camera_info, not the caller's
         raise SessionFormatError(f"invalid camera_info: {exc}") from None
 
 
@@ -285,7 +285,7 @@ def estimate_depth_track(
         No depth frames or intrinsics, or a frame the estimator rejects.
     """
     if workers < 1:
-        raise ShapeError(f"workers must be >= 1, got {workers}")
+        raise ValueError(f"workers must be >= 1, got {workers}")
     path = Path(session)
     total, t_first, t_last = depth_frame_count(path)
     chosen = select_frames(total, frames=frames, every=every)
@@ -302,7 +302,7 @@ def estimate_depth_track(
             if hasattr(estimator, "estimate_batch"):
                 return list(estimator.estimate_batch([f.depth_mm for f in frames], intr))
             return [estimator.estimate(f.depth_mm, intr) for f in frames]
-        except HandctlError as exc:
+        except (HandctlError, ShapeError) as exc:  # the session's frames, not the caller's
             raise SessionFormatError(
                 f"{path.name}, depth frame at {frames[0].log_time_ns} ns: {exc}"
             ) from None

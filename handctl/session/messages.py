@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from handctl.errors import SessionFormatError, ShapeError
+from handctl.errors import SessionFormatError
 from handctl.session.cdr import CdrDecoder, CdrEncoder
 from handctl.session.samples import (
     CameraInfoSample,
@@ -515,5 +515,5 @@ def decode(type_name: str, data: bytes | memoryview, log_time_ns: int) -> Sample
         raise SessionFormatError(f"message type {type_name!r} is not one handctl reads")
     try:
         return message_type.decode(memoryview(data), log_time_ns)
-    except (ShapeError, struct.error, UnicodeDecodeError) as exc:
+    except (ValueError, TypeError, struct.error) as exc:  # ShapeError, UnicodeDecodeError too
         raise SessionFormatError(f"malformed {type_name} message: {exc}") from None

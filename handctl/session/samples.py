@@ -58,7 +58,7 @@ def _stamp(value: Any, name: str = "stamp_ns") -> int:
 
 def _text(value: Any, name: str) -> str:
     if not isinstance(value, str):
-        raise ShapeError(f"{name} must be a str, got {type(value).__name__}")
+        raise TypeError(f"{name} must be a str, got {type(value).__name__}")
     return value
 
 
@@ -181,7 +181,7 @@ class GloveSample(_Sample):
         object.__setattr__(self, "frame_id", _text(self.frame_id, "frame_id"))
         sequence = _stamp(self.sequence, "sequence")
         if not 0 <= sequence < 2**32:
-            raise ShapeError(f"sequence must fit in uint32, got {sequence}")
+            raise ValueError(f"sequence must fit in uint32, got {sequence}")
         object.__setattr__(self, "sequence", sequence)
         object.__setattr__(
             self, "channels", _float_array(self.channels, "channels", (None,), np.float32)
@@ -344,7 +344,7 @@ class HandJointsSample(_Sample):
         try:
             state = ViewState(self.view_state)
         except ValueError:
-            raise ShapeError(
+            raise ValueError(
                 f"view_state must be one of {[s.value for s in ViewState]}, got {self.view_state!r}"
             ) from None
         object.__setattr__(self, "view_state", state)

@@ -93,7 +93,7 @@ class Box:
         if not np.allclose(rot.T @ rot, np.eye(3), atol=1e-6) or np.linalg.det(rot) < 0:
             raise ShapeError("box R_Sc_box must be a rotation matrix")
         if not np.all(half > 0):
-            raise ShapeError(f"box half extents must be positive, got {half}")
+            raise ValueError(f"box half extents must be positive, got {half}")
         object.__setattr__(self, "centre", centre)
         object.__setattr__(self, "R_Sc_box", rot)
         object.__setattr__(self, "half_extents", half)
@@ -103,7 +103,7 @@ class Box:
 def _check_label(label: int) -> int:
     value = int(label)
     if value not in (Surface.HAND, Surface.OCCLUDER, Surface.BACKGROUND):
-        raise ShapeError(f"surface label must be one of 1, 2, 3 (Surface), got {label}")
+        raise ValueError(f"surface label must be one of 1, 2, 3 (Surface), got {label}")
     return value
 
 
@@ -182,7 +182,7 @@ class Scene:
         self.sphere_labels = _labels(self.sphere_labels, m, "sphere_labels")
         for box in self.boxes:
             if not isinstance(box, Box):
-                raise ShapeError(f"boxes must hold Box instances, got {type(box).__name__}")
+                raise TypeError(f"boxes must hold Box instances, got {type(box).__name__}")
         planes = np.asarray(self.planes, dtype=np.float64).reshape(-1, 4)
         if not np.all(np.isfinite(planes)):
             raise ShapeError("planes must be finite")
@@ -981,7 +981,7 @@ def render_depth(
     import cv2
 
     if not isinstance(scene, Scene):
-        raise ShapeError(f"scene must be a Scene, got {type(scene).__name__}")
+        raise TypeError(f"scene must be a Scene, got {type(scene).__name__}")
     grids = _grids(intrinsics)
     shape = intrinsics.shape
     h, w = shape

@@ -539,14 +539,14 @@ class GloveFit:
             a.setflags(write=False)
             object.__setattr__(self, name, a)
         if np.any(self.arm_scale <= 0) or np.any(self.digit_fit <= 0):
-            raise ShapeError("GloveFit.arm_scale and digit_fit must be positive")
+            raise ValueError("GloveFit.arm_scale and digit_fit must be positive")
         for name in ("channel_gain", "saturation_strain"):
             if np.any(getattr(self, name) <= 0):
-                raise ShapeError(f"GloveFit.{name} must be positive")
+                raise ValueError(f"GloveFit.{name} must be positive")
         if np.any(self.crosstalk_scale < 0) or np.any(np.abs(self.twist_rad) >= math.pi / 2):
-            raise ShapeError("GloveFit.crosstalk_scale must be >= 0 and |twist_rad| < pi/2")
+            raise ValueError("GloveFit.crosstalk_scale must be >= 0 and |twist_rad| < pi/2")
         if not 0.0 <= self.crosstalk < 0.5:
-            raise ShapeError(f"GloveFit.crosstalk must be in [0, 0.5), got {self.crosstalk}")
+            raise ValueError(f"GloveFit.crosstalk must be in [0, 0.5), got {self.crosstalk}")
 
     @property
     def fit_ratio(self) -> float:
@@ -566,7 +566,7 @@ class GloveFit:
         """Inverse of :meth:`as_dict`."""
         missing = [f.name for f in fields(cls) if f.name not in d]
         if missing:
-            raise ShapeError(f"glove fit is missing {', '.join(missing)}")
+            raise ValueError(f"glove fit is missing {', '.join(missing)}")
         return cls(**{f.name: d[f.name] for f in fields(cls)})  # type: ignore[arg-type]
 
 
@@ -964,7 +964,7 @@ class GloveStream:
         t = t.astype(np.int64)
         t_full = t if self._last_t_ns is None else np.concatenate([[self._last_t_ns], t])
         if np.any(np.diff(t_full) <= 0):
-            raise ShapeError("t_ns must be strictly increasing and continue the previous block")
+            raise ValueError("t_ns must be strictly increasing and continue the previous block")
         dt = np.diff(t_full).astype(float) / 1e9
         if self._last_t_ns is None:
             dt = np.concatenate([[0.0], dt])

@@ -43,7 +43,7 @@ from handctl.body.hand import (
     forward_kinematics,
     phalanx_rotations,
 )
-from handctl.errors import ShapeError
+from handctl.errors import ConfigError
 from handctl.geometry.checks import FloatArray
 from handctl.geometry.quaternions import matrix_from_quaternion
 
@@ -115,7 +115,7 @@ def _read_glb(path: Path) -> tuple[dict, bytes]:
     data = path.read_bytes()
     magic, version, _length = struct.unpack_from("<4sII", data, 0)
     if magic != b"glTF" or version != 2:
-        raise ShapeError(f"{path} is not a binary glTF 2.0 file")
+        raise ConfigError(f"{path} is not a binary glTF 2.0 file")
     json_len, _ = struct.unpack_from("<II", data, 12)
     doc = json.loads(data[20 : 20 + json_len])
     at = 20 + json_len
@@ -207,7 +207,7 @@ class MeshShape:
 
     def __post_init__(self) -> None:
         if not (0.3 < self.girth < 3.0 and 0.3 < self.palm_thickness < 3.0):
-            raise ShapeError(
+            raise ValueError(
                 f"mesh girth and palm thickness must be in (0.3, 3), got "
                 f"{self.girth}, {self.palm_thickness}"
             )

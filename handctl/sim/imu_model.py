@@ -298,7 +298,7 @@ class ImuTrack:
     def concatenate(tracks: list[ImuTrack]) -> ImuTrack:
         """Join consecutive blocks into one track (e.g. the blocks of one stream)."""
         if not tracks:
-            raise ShapeError("ImuTrack.concatenate needs at least one track")
+            raise ValueError("ImuTrack.concatenate needs at least one track")
         return ImuTrack(
             **{
                 f.name: np.concatenate([getattr(t, f.name) for t in tracks], axis=0)
@@ -325,7 +325,7 @@ def imu_timestamps(duration_s: float, rate_hz: float = IMU_RATE_HZ, t0_ns: int =
         Timestamps, ns.
     """
     if not (rate_hz > 0 and duration_s >= 0):
-        raise ShapeError(f"need rate_hz > 0 and duration_s >= 0, got {rate_hz}, {duration_s}")
+        raise ValueError(f"need rate_hz > 0 and duration_s >= 0, got {rate_hz}, {duration_s}")
     n = math.floor(duration_s * rate_hz + 1e-9)
     return t0_ns + np.round(np.arange(n) * (_NS_PER_S / rate_hz)).astype(np.int64)
 
@@ -465,7 +465,7 @@ class ImuSimulator:
         prev_t = self._last_t_ns
         t_full = t if prev_t is None else np.concatenate([[prev_t], t])
         if np.any(np.diff(t_full) <= 0):
-            raise ShapeError("t_ns must be strictly increasing and continue the previous block")
+            raise ValueError("t_ns must be strictly increasing and continue the previous block")
         q_true = _orientation_as_quaternion(R_G_S, n)
         omega = _check_vectors(omega_S, n, "omega_S")
         acc_lin = _check_vectors(a_G, n, "a_G")

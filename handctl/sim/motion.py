@@ -189,7 +189,7 @@ class UniformBSpline:
         if c.ndim != 2 or c.shape[0] < 1:
             raise ShapeError(f"control must have shape (K, D) with K >= 1, got {c.shape}")
         if not self.step_s > 0:
-            raise ShapeError(f"step_s must be positive, got {self.step_s}")
+            raise ValueError(f"step_s must be positive, got {self.step_s}")
         object.__setattr__(self, "control", c)
 
     @property
@@ -249,9 +249,9 @@ class MoveHold:
                 f"times_s (K,) and values (K, D) must match, got {times.shape}, {values.shape}"
             )
         if times.shape[0] < 1 or np.any(np.diff(times) <= 0) or np.any(hold < 0):
-            raise ShapeError("times_s must be strictly increasing and hold_s non-negative")
+            raise ValueError("times_s must be strictly increasing and hold_s non-negative")
         if np.any(times[:-1] + hold[:-1] >= times[1:]):
-            raise ShapeError("each hold must end before the next key's arrival time")
+            raise ValueError("each hold must end before the next key's arrival time")
         object.__setattr__(self, "times_s", times)
         object.__setattr__(self, "values", values)
         object.__setattr__(self, "hold_s", hold)
@@ -370,7 +370,7 @@ class Pulses:
         if poses.ndim != 2 or poses.shape[0] != times.shape[0]:
             raise ShapeError(f"poses must have shape ({times.shape[0]}, D), got {poses.shape}")
         if np.any(np.diff(times, axis=1) <= 0) or np.any(times[1:, 0] < times[:-1, 3]):
-            raise ShapeError("pulse times must increase within and between pulses")
+            raise ValueError("pulse times must increase within and between pulses")
         object.__setattr__(self, "times_s", times)
         object.__setattr__(self, "poses", poses)
 
@@ -416,7 +416,7 @@ class Crossfade:
             )
         flat = fades.ravel()
         if np.any(fades[:, 1] <= fades[:, 0]) or np.any(np.diff(flat) < 0):
-            raise ShapeError("fades_s must be increasing, non-overlapping intervals")
+            raise ValueError("fades_s must be increasing, non-overlapping intervals")
         object.__setattr__(self, "fades_s", fades)
 
     def weights(self, t_s: FloatArray) -> FloatArray:
@@ -819,7 +819,7 @@ class Motion:
 
     def __post_init__(self) -> None:
         if not self.phases:
-            raise ShapeError("a motion needs at least one phase window")
+            raise ValueError("a motion needs at least one phase window")
         starts = np.array([w.start_s for w in self.phases])
         object.__setattr__(self, "_phase_starts", starts)
 

@@ -47,9 +47,9 @@ def test_segment_lengths_round_trip_and_validation() -> None:
     assert arr.shape == (6,)
     assert SegmentLengths.from_array(arr) == LENGTHS
     assert list(LENGTHS.as_dict()) == list(SEGMENT_NAMES)
-    with pytest.raises(ShapeError, match="l3"):
+    with pytest.raises(ValueError, match="l3"):
         SegmentLengths(0.1, 0.1, -0.1, 0.1, 0.1, 0.1)
-    with pytest.raises(ShapeError, match="l6"):
+    with pytest.raises(ValueError, match="l6"):
         SegmentLengths(0.1, 0.1, 0.1, 0.1, 0.1, float("nan"))
     with pytest.raises(ShapeError, match=r"\(6,\)"):
         SegmentLengths.from_array([0.1] * 5)
@@ -147,7 +147,7 @@ def test_head_signs() -> None:
 
 def test_rejects_bad_rotations() -> None:
     R_bad = np.eye(3) * 2.0
-    with pytest.raises(ShapeError, match="R_G_Bu"):
+    with pytest.raises(ValueError, match="R_G_Bu"):
         wrist_in_camera(np.eye(3), R_T, R_T, R_bad, R_T, LENGTHS)
     with pytest.raises(ShapeError, match="R_Sc_G"):
         measurement_matrix(np.eye(2), R_T, R_T, R_T, R_T)

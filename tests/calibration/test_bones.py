@@ -24,7 +24,7 @@ from handctl.calibration.bones import (
     BoneCalibration,
     calibrate_bones,
 )
-from handctl.errors import CalibrationError, ShapeError
+from handctl.errors import CalibrationError
 from handctl.geometry.rotations import rotation_x, rotation_y, rotation_z
 from handctl.perception.track import DepthTrack
 
@@ -241,9 +241,9 @@ def test_too_few_confident_frames_reports_counts(subject_hand: HandShape) -> Non
     empty = track.select(np.zeros(30, bool))
     with pytest.raises(CalibrationError, match="seen in 0 of 0 frames"):
         calibrate_bones(empty)
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         calibrate_bones(track, min_alpha=1.5)
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         calibrate_bones(track, min_frames=0)
 
 

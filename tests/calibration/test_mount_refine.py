@@ -16,7 +16,7 @@ from handctl.calibration.segments import (
     segment_measurements,
 )
 from handctl.calibration.streams import ImuTrack
-from handctl.errors import CalibrationError, ShapeError
+from handctl.errors import CalibrationError
 from handctl.geometry.quaternions import (
     matrix_from_quaternion,
     quaternion_from_matrix,
@@ -180,7 +180,7 @@ def test_hinge_times_thin_out_a_still_hold() -> None:
     assert 40 < moving <= 121  # most of the 10 Hz grid while the arm moves
     full = hinge_times(tracks["upper_arm"], tracks["forearm"], rate_hz=10.0, min_turn_deg=0.0)
     assert full.shape[0] == 200
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         hinge_times(tracks["upper_arm"], tracks["forearm"], rate_hz=0.0)
 
 
@@ -248,7 +248,7 @@ def test_heading_knots_follow_headings_that_wander_over_the_take() -> None:
     fitted = knots.heading_track_deg[:, 0]
     assert np.corrcoef(fitted, true)[0, 1] > 0.8
     assert np.sqrt(np.mean((fitted - true) ** 2)) < 1.5
-    with pytest.raises(ShapeError, match="heading_knot_s"):
+    with pytest.raises(ValueError, match="heading_knot_s"):
         refine_mounts(*args, heading_knot_s=0.0)
 
 

@@ -131,14 +131,14 @@ def test_missing_imu_or_mount_is_a_calibration_error(takes: dict) -> None:
     mounts = {k: v for k, v in s.mounts.items() if k != "head"}
     with pytest.raises(CalibrationError, match="mounting rotation for the head"):
         segment_measurements(s.track, s.imus, mounts, s.R_Sh_Sc, s.R_G_Bt, lag_s=0.02)
-    with pytest.raises(ShapeError, match="R_Sh_Sc"):
+    with pytest.raises(ValueError, match="R_Sh_Sc"):
         segment_measurements(s.track, s.imus, s.mounts, np.ones((3, 3)), s.R_G_Bt, lag_s=0.02)
 
 
 def test_measurement_shapes_are_checked() -> None:
     with pytest.raises(ShapeError, match="H"):
         SegmentMeasurements(np.arange(4), np.zeros((4, 3)), np.zeros((4, 3, 5)), np.ones(4))
-    with pytest.raises(ShapeError, match="alpha_wrist"):
+    with pytest.raises(ValueError, match="alpha_wrist"):
         SegmentMeasurements(np.arange(4), np.zeros((4, 3)), np.zeros((4, 3, 6)), np.zeros(4))
     with pytest.raises(ShapeError, match="finite"):
         SegmentMeasurements(np.arange(1), np.full((1, 3), np.nan), np.zeros((1, 3, 6)), [1.0])
@@ -251,9 +251,9 @@ def test_positivity_guard(takes: dict) -> None:
 
 def test_filter_constructor_and_update_reject_bad_input() -> None:
     prior = population_prior(1.7, std_m=WIDE)
-    with pytest.raises(ShapeError, match="positive definite"):
+    with pytest.raises(ValueError, match="positive definite"):
         SegmentFilter(prior.mean, np.zeros((6, 6)))
-    with pytest.raises(ShapeError, match="symmetric"):
+    with pytest.raises(ValueError, match="symmetric"):
         SegmentFilter(prior.mean, np.eye(6) + np.triu(np.ones((6, 6)), 1))
     with pytest.raises(ShapeError, match=r"\(6, 6\)"):
         SegmentFilter(prior.mean, np.eye(5))
@@ -285,7 +285,7 @@ def test_noise_model_scales_with_alpha() -> None:
     np.testing.assert_allclose(
         np.sqrt(np.diagonal(cov, axis1=1, axis2=2)), [[0.005, 0.005, 0.01], [0.01, 0.01, 0.02]]
     )
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         WristNoise((0.0, 1.0, 1.0))
 
 

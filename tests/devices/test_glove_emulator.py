@@ -18,7 +18,6 @@ from handctl.devices.glove_protocol import (
 )
 from handctl.emulators.faults import FaultConfig
 from handctl.emulators.glove import GloveEmulator, synthetic_glove_source
-from handctl.errors import ShapeError
 
 
 class RawPort:
@@ -50,7 +49,7 @@ def test_device_clock_drifts_and_starts_at_a_seeded_offset(tmp_path: Path) -> No
     assert a.device_time_us(0.0) >= 1_000_000  # it has been on for a while
     assert a.device_time_us(100.0) - a.device_time_us(0.0) == 100_003_000  # +30 ppm
     assert b.device_time_us(100.0) - b.device_time_us(0.0) == 99_995_000
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         GloveEmulator(tmp_path / "d", channels=0)
 
 

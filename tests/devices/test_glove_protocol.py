@@ -96,16 +96,16 @@ def test_info_round_trip() -> None:
     (frame,) = FrameDecoder().feed(encode_info(7, 123_456_789, DOC_INFO))
     assert frame.info() == DOC_INFO
     assert (frame.sequence, frame.device_time_us) == (7, 123_456_789)
-    with pytest.raises(ShapeError, match="not a SAMPLE"):
+    with pytest.raises(ValueError, match="not a SAMPLE"):
         frame.channels()
 
 
 def test_encoder_rejects_bad_input() -> None:
     with pytest.raises(ShapeError):
         encode_sample(0, 0, np.zeros((2, 3)))
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         encode_frame(FrameType.SAMPLE, 0, -1, b"\0" * 4)
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         GloveInfo((1, 0, 0), 44, 60.0, 1_000_000, 1, "X" * 17).to_payload()
 
 

@@ -252,13 +252,13 @@ def test_writer_refuses_bad_input(tmp_path: Path) -> None:
     path = tmp_path / f"x{suffix}"
     with RealSenseBagWriter(path, DEPTH_INFO, depth_scale_m=SCALE_M) as writer:
         writer.write(10, DEPTH[0])
-        with pytest.raises(ShapeError, match="stamps must increase"):
+        with pytest.raises(ValueError, match="stamps must increase"):
             writer.write(10, DEPTH[1])
-        with pytest.raises(ShapeError, match="does not fit 16 bits"):
+        with pytest.raises(ValueError, match="does not fit 16 bits"):
             writer.write(20, np.full((H, W), 7000, np.uint16))  # 70000 units of 0.1 mm
         with pytest.raises(ShapeError, match="uint16 of shape"):
             writer.write(30, DEPTH[0].astype(np.float32))
-        with pytest.raises(ShapeError, match="rgb is required"):
+        with pytest.raises(ValueError, match="rgb is required"):
             writer.write(40, DEPTH[0], RGB[0])
     assert writer.summary().frames == 1
     with pytest.raises(DeviceError, match="exists"):

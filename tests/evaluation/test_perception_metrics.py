@@ -224,7 +224,7 @@ def test_records_check_shapes() -> None:
     rec = _records([V], [True], [False], np.zeros((1, J)), np.full((1, J), 0.9))
     with pytest.raises(ShapeError):
         PerceptionRecords(**{**rec.__dict__, "alpha": np.zeros((2, J))})
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         PerceptionRecords(**{**rec.__dict__, "view_state": None})
 
 

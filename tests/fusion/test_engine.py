@@ -18,7 +18,7 @@ import pytest
 
 from handctl.body.hand import WRIST_NODES, default_hand_shape, forward_kinematics
 from handctl.body.skeleton import SegmentLengths
-from handctl.errors import HandctlError, ShapeError
+from handctl.errors import HandctlError, SessionFormatError
 from handctl.fusion.engine import (
     FusedEstimate,
     FusionEngine,
@@ -307,16 +307,16 @@ def test_other_latencies_shift_capture_times() -> None:
 def test_bad_input_is_a_clear_error() -> None:
     samples, times = streams(0.5)
     engine = FusionEngine(make_setup(times))
-    with pytest.raises(ShapeError, match="ImuSample"):
+    with pytest.raises(SessionFormatError, match="ImuSample"):
         engine.push(IMU_HEAD, GloveSample(1, "g", 0, np.zeros(44)), 1)
-    with pytest.raises(ShapeError, match="integer"):
+    with pytest.raises(TypeError, match="integer"):
         engine.push(IMU_HEAD, samples[0][1], 1.5)  # type: ignore[arg-type]
     no_info = [s for s in samples if s[0] != DEPTH_INFO]
     with pytest.raises(HandctlError, match="intrinsics"):
         run(no_info, make_setup(times))
-    with pytest.raises(ShapeError, match="FusionSetup"):
+    with pytest.raises(TypeError, match="FusionSetup"):
         FusionEngine("setup")  # type: ignore[arg-type]
     with pytest.raises(HandctlError, match="depth_batch"):
         FusionParams(depth_batch=0)
-    with pytest.raises(ShapeError, match="glove_model"):
+    with pytest.raises(TypeError, match="glove_model"):
         replace(make_setup(times), glove_model=object())

@@ -20,7 +20,7 @@ from handctl.body.hand import (
     inverse_kinematics,
     sample_angles,
 )
-from handctl.errors import ConfigError, ShapeError
+from handctl.errors import ConfigError
 from handctl.fusion.error_model import (
     DEFAULT_ALPHA_EDGES,
     AngleErrorModel,
@@ -332,12 +332,13 @@ def test_bad_input_raises_shape_or_config_error(tmp_path: Path) -> None:
         lambda: AngleErrorModel(**{**_fields(model), "weight": model.weight * 2.0}),
         lambda: AngleErrorModel(**{**_fields(model), "cov": model.cov[:5]}),
         lambda: AngleErrorModel(**{**_fields(model), "alpha_reduction": "max"}),
-        lambda: LocalFusionParams(merge="table"),  # type: ignore[arg-type]
         lambda: dataclasses.replace(model, ambiguous_finger="depth"),  # type: ignore[arg-type]
     ]
     for case in cases:
-        with pytest.raises(ShapeError):
+        with pytest.raises(ValueError):
             case()
+    with pytest.raises(TypeError, match="must be a Merge"):
+        LocalFusionParams(merge="table")  # type: ignore[arg-type]
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"format": "something else"}))
     for path in (bad, tmp_path / "missing.json"):

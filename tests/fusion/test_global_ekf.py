@@ -421,19 +421,19 @@ def test_bad_shapes_and_values_raise_shape_or_config_errors() -> None:
         ImuReading(np.zeros(3), np.zeros(3))
     with pytest.raises(ShapeError, match="gyro_S"):
         ImuReading(q, np.zeros(4))
-    with pytest.raises(ShapeError, match="non-zero"):
+    with pytest.raises(ValueError, match="non-zero"):
         ImuReading(np.zeros(4), np.zeros(3))
     with pytest.raises(ShapeError, match="finite"):
         ImuReading(q, [0.0, np.nan, 0.0])
     with pytest.raises(ShapeError, match="p_Sc"):
         CameraReading(np.zeros(2), 1.0)
-    with pytest.raises(ShapeError, match="alpha"):
+    with pytest.raises(ValueError, match="alpha"):
         CameraReading(np.zeros(3), 1.5)
-    with pytest.raises(ShapeError, match="R_Bu_Su"):
+    with pytest.raises(ValueError, match="R_Bu_Su"):
         replace(cal, R_Bu_Su=2.0 * np.eye(3))
     with pytest.raises(ShapeError, match="R_G_Bt"):
         replace(cal, R_G_Bt=np.eye(4))
-    with pytest.raises(ShapeError, match="SegmentLengths"):
+    with pytest.raises(TypeError, match="SegmentLengths"):
         replace(cal, segments=[0.1] * 6)
     with pytest.raises(ConfigError, match="chain_std_m"):
         EkfNoise(chain_std_m=-0.01)
@@ -441,25 +441,25 @@ def test_bad_shapes_and_values_raise_shape_or_config_errors() -> None:
         EkfNoise(camera_std_m=0.0)
     with pytest.raises(ConfigError, match="camera_alpha_min"):
         EkfNoise(camera_alpha_min=0.0)
-    with pytest.raises(ShapeError, match="t_ns"):
+    with pytest.raises(TypeError, match="t_ns"):
         ImuReadings(0.5, *(ImuReading(q, np.zeros(3)) for _ in range(3)))  # type: ignore[arg-type]
-    with pytest.raises(ShapeError, match="initial"):
+    with pytest.raises(TypeError, match="initial"):
         GlobalEkf(cal, EkfNoise(), {"head": ImuReading(q, np.zeros(3))})  # type: ignore[arg-type]
 
     f = GlobalEkf(cal, EkfNoise(), _readings([q] * 3, [np.zeros(3)] * 3, t_ns=1000 * MS))
-    with pytest.raises(ShapeError, match="location"):
+    with pytest.raises(ValueError, match="location"):
         f.update_imu("left_arm", q, np.zeros(3))
     with pytest.raises(ShapeError, match="q_G_S"):
         f.update_imu("head", np.eye(3), np.zeros(3))
     with pytest.raises(ShapeError, match=r"shape \(3,\)"):
         f.update_camera(np.zeros((1, 3)), 1.0)
-    with pytest.raises(ShapeError, match="alpha"):
+    with pytest.raises(ValueError, match="alpha"):
         f.update_camera(np.zeros(3), -0.1)
     with pytest.raises(ShapeError, match="dt_s"):
         f.predict(-0.01)
-    with pytest.raises(ShapeError, match="time-ordered"):
+    with pytest.raises(ValueError, match="time-ordered"):
         f.step(999 * MS)
-    with pytest.raises(ShapeError, match="location"):
+    with pytest.raises(ValueError, match="location"):
         f.q_G_S("hand")
     with pytest.raises(ShapeError, match="shape"):
         chain_position_Sc(np.eye(3), np.eye(3), np.eye(4), cal)

@@ -148,9 +148,9 @@ def test_the_mean_weight_fits_the_frames_mean_angle_not_only_each_angle() -> Non
         e = LearnedMerge(A, ZERO_MERGE).recalibrate_glove(test["glove"]) - test["truth"]
         recal[weight] = np.abs(e.mean(axis=1)).mean()
     assert recal[0.0] > 0.022 and recal[1.0] < 0.75 * recal[0.0]
-    with pytest.raises(ShapeError, match="mean_weight"):
+    with pytest.raises(ValueError, match="mean_weight"):
         fit_glove_recalibration(fit["glove"], fit["truth"], mean_weight=-1)
-    with pytest.raises(ShapeError, match="mean_weight"):
+    with pytest.raises(ValueError, match="mean_weight"):
         fit_merge_weights(
             fit["glove"], fit["depth"], fit["truth"], fit["alpha"], _no_chain(2_000), mean_weight=-1
         )
@@ -182,7 +182,7 @@ def test_chain_disagreement_is_the_gated_offset_against_the_base() -> None:
         chain_disagreement(depth_H, glove_H, alpha)
     with pytest.raises(ShapeError, match="shape"):
         chain_disagreement(glove_H[:2], glove_H, alpha)
-    with pytest.raises(ShapeError, match=r"\[0, 1\]"):
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
         chain_disagreement(glove_H, glove_H, alpha * 2.0)
 
 
@@ -235,7 +235,7 @@ def test_features_are_gated_by_confidence() -> None:
     d[0, 3] = np.nan
     with pytest.raises(ShapeError, match="finite where their confidence"):
         merge_features(g, d, a)
-    with pytest.raises(ShapeError, match=r"\[0, 1\]"):
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
         merge_features(g, g, a * 2.0)
     with pytest.raises(ShapeError, match="share a shape"):
         merge_features(g, g[:2], a)
@@ -261,7 +261,7 @@ def test_recalibrated_glove_wraps_only_the_kinds_it_was_fitted_on() -> None:
     np.testing.assert_allclose(
         wrapped.predict(np.zeros((2, 5))), model.recalibrate_glove(np.zeros((2, N_ANGLES)))
     )
-    with pytest.raises(ShapeError, match="predict"):
+    with pytest.raises(ValueError, match="predict"):
         RecalibratedGlove(object(), model)
 
 
@@ -319,7 +319,7 @@ def test_round_trip_bad_files_and_the_shipped_merge(tmp_path: Path) -> None:
         load_learned_merge(tmp_path / "broken.json")
     with pytest.raises(ShapeError, match="more"):
         fit_glove_recalibration(np.zeros((10, N_ANGLES)), np.zeros((10, N_ANGLES)))
-    with pytest.raises(ShapeError, match="merge must be a Merge"):
+    with pytest.raises(TypeError, match="merge must be a Merge"):
         LocalFusionParams(merge="learned")  # type: ignore[arg-type]
     # The field's name up to 0.1.0 is read for one more release, with a warning.
     shipped = load_learned_merge()

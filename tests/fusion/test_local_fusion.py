@@ -24,7 +24,6 @@ from handctl.body.hand import (
     inverse_kinematics,
     sample_angles,
 )
-from handctl.errors import ShapeError
 from handctl.fusion.local import (
     ANGLE_DEPENDENCIES,
     LocalFusionParams,
@@ -277,7 +276,7 @@ def test_any_merge_of_the_protocol_is_used_as_it_says() -> None:
     assert np.all(out.alpha_used == 0.5)
     # The α rule through the protocol moves every angle 0.3 of the way.
     np.testing.assert_allclose(fused(LocalFusionParams()).angles, glove - 0.3 * 0.2, atol=1e-9)
-    with pytest.raises(ShapeError, match="chain features"):
+    with pytest.raises(ValueError, match="chain features"):
         merge_for("learned").merge(glove[None], depth_angles[None], np.ones((1, N_ANGLES)))
 
 
@@ -456,7 +455,7 @@ def test_bad_inputs_raise_shape_error() -> None:
         lambda: angle_accuracy(np.zeros((3, N_ANGLES)), np.zeros((4, N_ANGLES))),
     ]
     for case in cases:
-        with pytest.raises(ShapeError):
+        with pytest.raises(ValueError):
             case()
 
 

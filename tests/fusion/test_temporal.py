@@ -120,13 +120,13 @@ def test_bad_input_and_settings_are_clear_errors() -> None:
     filt = TemporalMerge()
     g = np.zeros(N_ANGLES)
     filt.step(10, g, g)
-    with pytest.raises(ShapeError, match="time order"):
+    with pytest.raises(ValueError, match="time order"):
         filt.step(5, g, g)
     with pytest.raises(ShapeError, match="glove"):
         filt.step(20, np.zeros(3), g)
     with pytest.raises(ShapeError, match="merged"):
         filt.step(20, g, np.full(N_ANGLES, np.nan))
-    with pytest.raises(ShapeError, match="depth_alpha is required"):
+    with pytest.raises(ValueError, match="depth_alpha is required"):
         filt.step(20, g, g, g)
     with pytest.raises(ShapeError, match=r"\[0, 1\]"):
         filt.step(20, g, g, g, np.full(N_ANGLES, 2.0))
@@ -147,7 +147,7 @@ def test_bad_input_and_settings_are_clear_errors() -> None:
             TemporalMergeParams(**{key: value})
     with pytest.raises(ConfigError, match=r"unknown key.*bias_gian"):
         TemporalMergeParams.from_dict({"bias_gian": 0.5})
-    with pytest.raises(ShapeError, match="TemporalMergeParams"):
+    with pytest.raises(TypeError, match="TemporalMergeParams"):
         TemporalMerge({"bias_gain": 0.5})  # type: ignore[arg-type]
     with pytest.raises(ShapeError, match="shape"):
         temporal_merge_batch(

@@ -96,5 +96,5 @@ def test_realsense_d435_depth_nominal() -> None:
 def test_invalid_intrinsics_raise(kwargs: dict[str, float]) -> None:
     base = {"width": 10, "height": 10, "fx": 5.0, "fy": 5.0, "cx": 4.5, "cy": 4.5}
     base.update(kwargs)
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         CameraIntrinsics(**base)  # type: ignore[arg-type]

@@ -183,11 +183,11 @@ def test_angular_velocity_constant_rate_body_and_global() -> None:
 
 def test_angular_velocity_rejects_bad_time() -> None:
     q = np.tile([1.0, 0, 0, 0], (3, 1))
-    with pytest.raises(ShapeError, match="t_s"):
+    with pytest.raises(ValueError, match="t_s"):
         angular_velocity_from_quaternions(q, [0.0, 0.0, 1.0])
     with pytest.raises(ShapeError, match="t_s"):
         angular_velocity_from_quaternions(q, [0.0, 1.0])
-    with pytest.raises(ShapeError, match="frame"):
+    with pytest.raises(ValueError, match="frame"):
         angular_velocity_from_quaternions(q, [0.0, 1.0, 2.0], frame="sensor")  # type: ignore[arg-type]
 
 
@@ -198,11 +198,11 @@ def test_validation_of_quaternion_inputs() -> None:
         quaternion_normalize([np.nan, 0.0, 0.0, 1.0])
     with pytest.raises(ShapeError, match="non-zero"):
         quaternion_normalize([0.0, 0.0, 0.0, 0.0])
-    with pytest.raises(ShapeError, match="orthonormal"):
+    with pytest.raises(ValueError, match="orthonormal"):
         quaternion_from_matrix(np.diag([1.0, 2.0, 1.0]))
     with pytest.raises(ShapeError, match="determinant"):
         quaternion_from_matrix(np.diag([1.0, 1.0, -1.0]))
-    with pytest.raises(ShapeError, match="Rotation"):
+    with pytest.raises(TypeError, match="Rotation"):
         quaternion_from_scipy(np.eye(3))  # type: ignore[arg-type]
 
 

@@ -178,7 +178,7 @@ def test_alignment_input_validation() -> None:
         kabsch(np.zeros((4, 2)), np.zeros((4, 2)))
     with pytest.raises(ShapeError, match="finite"):
         kabsch(np.full((4, 3), np.nan), np.zeros((4, 3)))
-    with pytest.raises(ShapeError, match="non-negative"):
+    with pytest.raises(ValueError, match="non-negative"):
         kabsch(np.eye(3), np.eye(3), weights=[1.0, -1.0, 1.0])
-    with pytest.raises(ShapeError, match="positive sum"):
+    with pytest.raises(ValueError, match="positive sum"):
         kabsch(np.eye(3), np.eye(3), weights=[0.0, 0.0, 0.0])

@@ -105,5 +105,5 @@ def test_concatenate_renumbers_sessions_and_refuses_mixed_labels() -> None:
     ab = concatenate([a, b])
     assert len(ab) == len(a) + len(b) and ab.subjects == ["train-0000", "train-0005"]
     assert set(np.unique(ab.session_index)) == {0, 1}
-    with pytest.raises(ShapeError, match="labels"):
+    with pytest.raises(ValueError, match="labels"):
         concatenate([a, as_depth_labels(b)])

@@ -35,7 +35,7 @@ def test_reorder_takes_other_channel_orders_into_the_layout() -> None:
     names = list(reversed(layout.channel_names))
     idx = layout.reorder_from(names)
     assert [names[i] for i in idx] == list(layout.channel_names)
-    with pytest.raises(ShapeError, match="missing"):
+    with pytest.raises(SessionFormatError, match="missing"):
         layout.reorder_from(names[1:])
 
 
@@ -45,9 +45,9 @@ def test_bad_layouts_and_readings_are_rejected() -> None:
         GloveLayout.from_record({"channel_names": rec["channel_names"]})
     idx = np.array(rec["grid_index"])
     idx[1] = idx[0]
-    with pytest.raises(ShapeError, match="share"):
+    with pytest.raises(ValueError, match="share"):
         GloveLayout(tuple(rec["channel_names"]), (6, 10), idx)
-    with pytest.raises(ShapeError, match="outside"):
+    with pytest.raises(ValueError, match="outside"):
         GloveLayout(tuple(rec["channel_names"]), (5, 10), np.array(rec["grid_index"]))
     layout = GloveLayout.from_record(rec)
     with pytest.raises(ShapeError, match="44"):

@@ -65,12 +65,16 @@ def test_input_goes_onto_the_glove_grid_normalised() -> None:
         torch.zeros(2, 43),
         torch.zeros(2, 44, 1),
         torch.zeros(2, 44, dtype=torch.int64),
-        np.zeros((2, 44), dtype=np.float32),
     ],
 )
 def test_bad_input_raises_shape_error(x: object) -> None:
     with pytest.raises(ShapeError):
         _base()(x)
+
+
+def test_an_array_instead_of_a_tensor_is_a_type_error() -> None:
+    with pytest.raises(TypeError, match="float tensor"):
+        _base()(np.zeros((2, 44), dtype=np.float32))
 
 
 def test_nan_readings_are_rejected_not_propagated() -> None:
@@ -87,7 +91,7 @@ def test_bad_normalisation_and_sizes() -> None:
         build_base(SMALL, simulated_layout(), np.zeros(44), np.zeros(44))
     with pytest.raises(ShapeError):
         build_base(SMALL, simulated_layout(), np.zeros(40), np.ones(40))
-    with pytest.raises(ShapeError, match="post_kernel"):
+    with pytest.raises(ValueError, match="post_kernel"):
         GloveNetConfig(post_kernel=2)
 
 

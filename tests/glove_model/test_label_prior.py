@@ -72,7 +72,7 @@ def test_bad_input() -> None:
     valid = np.ones_like(z, dtype=bool)
     valid[1, 4] = False
     assert np.isnan(prior.posterior(z, valid)[1, 4])
-    with pytest.raises(ShapeError, match="positive definite"):
+    with pytest.raises(ValueError, match="positive definite"):
         LabelPrior(prior.mean, -prior.cov, prior.bias, prior.noise)
     with pytest.raises(ShapeError, match="21 finite"):
         LabelPrior(prior.mean[:5], prior.cov, prior.bias, prior.noise)

@@ -179,7 +179,7 @@ def test_unusable_frames_are_dropped(hand: HandShape) -> None:
     assert np.isfinite(labels.angles).all()
     empty = depth_angle_labels(track.select(np.zeros(12, bool)), hand)
     assert len(empty) == 0 and empty.angles.shape == (0, N_ANGLES)
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         depth_angle_labels(track, hand, min_alpha=-0.1)
 
 
@@ -255,7 +255,7 @@ def test_pairing_skips_gaps_edges_and_empty_labels() -> None:
         pair_with_glove(_labels_at(t), glove_t[:-1], glove)
     with pytest.raises(ShapeError):
         pair_with_glove(_labels_at(t), glove_t.astype(float), glove)
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         pair_with_glove(_labels_at(t), glove_t, glove, max_dt_s=0.0)
 
 

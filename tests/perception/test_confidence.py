@@ -59,7 +59,7 @@ def test_alpha_from_kappa() -> None:
     assert alpha_from_kappa(400.0, k=100.0) == pytest.approx(0.5)
     assert alpha_from_kappa(math.inf) == 0.0
     assert alpha_from_kappa(math.nan) == 0.0
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         alpha_from_kappa(10.0, k=0.0)
 
 
@@ -337,9 +337,9 @@ def test_bad_heatmap_shapes(bad: np.ndarray) -> None:
 def test_bad_batch_shapes() -> None:
     with pytest.raises(ShapeError):
         joint_confidences(np.zeros((8, 8)))
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         joint_confidences(np.zeros((0, 8, 8)))
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         ConfidenceParams(point_threshold=1.5)
 
 

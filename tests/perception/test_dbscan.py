@@ -158,16 +158,19 @@ def test_footprint() -> None:
 
 
 @pytest.mark.parametrize(
-    ("mask", "kwargs"),
+    ("mask", "kwargs", "error"),
     [
-        (np.zeros((4, 4), dtype=np.uint8), {}),
-        (np.zeros((2, 2, 2, 2), dtype=bool), {}),
-        (np.zeros((4, 4), dtype=bool), {"eps": 0.0}),
-        (np.zeros((4, 4), dtype=bool), {"eps": float("nan")}),
-        (np.zeros((4, 4), dtype=bool), {"min_samples": 0}),
-        (np.zeros((4, 4), dtype=bool), {"method": "kmeans"}),
+        (np.zeros((4, 4), dtype=np.uint8), {}, ShapeError),
+        (np.zeros((2, 2, 2, 2), dtype=bool), {}, ShapeError),
+        (np.zeros((4, 4), dtype=bool), {"eps": 0.0}, ValueError),
+        (np.zeros((4, 4), dtype=bool), {"eps": float("nan")}, ValueError),
+        (np.zeros((4, 4), dtype=bool), {"min_samples": 0}, ValueError),
+        (np.zeros((4, 4), dtype=bool), {"method": "kmeans"}, ValueError),
     ],
 )
-def test_bad_input(mask: np.ndarray, kwargs: dict) -> None:
-    with pytest.raises(ShapeError):
+def test_bad_input(mask: np.ndarray, kwargs: dict, error: type[Exception]) -> None:
+    """A mask of the wrong kind is a ShapeError; a setting out of range a ValueError (and not
+    a ShapeError: the array was right)."""
+    with pytest.raises(error) as raised:
         dbscan_mask(mask, **kwargs)
+    assert (raised.type is ShapeError) == (error is ShapeError)

@@ -114,7 +114,7 @@ def test_parallel_workers_give_the_same_track_in_order(tmp_path: Path) -> None:
     np.testing.assert_array_equal(one.log_time_ns, many.log_time_ns)
     np.testing.assert_array_equal(one.found, many.found)
     np.testing.assert_array_equal(one.joints_Sc, many.joints_Sc)
-    with pytest.raises(ShapeError, match="workers"):
+    with pytest.raises(ValueError, match="workers"):
         estimate_depth_track(path, FakeEstimator(), workers=0)
 
 

@@ -140,7 +140,7 @@ def test_bad_input_raises_shape_error(tiny: DepthPoseEstimator) -> None:
     small = CameraIntrinsics(320, 240, 190.0, 190.0, 160.0, 120.0)
     with pytest.raises(ShapeError):
         tiny.estimate(np.zeros(intr.shape, dtype=np.uint16), small)
-    with pytest.raises(ShapeError):
+    with pytest.raises(TypeError):
         tiny.estimate(np.zeros(intr.shape, dtype=np.uint16), "d435")  # type: ignore[arg-type]
 
 

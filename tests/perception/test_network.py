@@ -52,12 +52,16 @@ def test_output_shapes_and_size() -> None:
         torch.zeros(2, 32, 32),
         torch.zeros(2, 2, 32, 32),
         torch.zeros(2, 1, 32, 32, dtype=torch.int64),
-        np.zeros((2, 1, 32, 32), dtype=np.float32),
     ],
 )
 def test_bad_input_raises_shape_error(x: object) -> None:
     with pytest.raises(ShapeError):
         build_network(TINY)(x)
+
+
+def test_an_array_instead_of_a_tensor_is_a_type_error() -> None:
+    with pytest.raises(TypeError, match="float tensor"):
+        build_network(TINY)(np.zeros((2, 1, 32, 32), dtype=np.float32))
 
 
 def test_gradients_reach_every_parameter() -> None:

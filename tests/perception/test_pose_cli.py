@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from handctl.cli.main import main
-from handctl.errors import DatasetError, ShapeError
+from handctl.errors import ConfigError, DatasetError
 from handctl.evaluation.pose_frames import depth_images, parse_intrinsics, read_depth_image
 
 from helpers.dataset_fixtures import depth_frame, write_nyu, write_png16
@@ -36,7 +36,7 @@ def test_depth_images_in_each_layout(tmp_path: Path) -> None:
     intr = parse_intrinsics("588.03, 587.07,320,240", (480, 640))
     assert (intr.fx, intr.cy, intr.width) == (588.03, 240.0, 640)
     for bad in ("1,2,3", "a,b,c,d", "0,1,1,1"):
-        with pytest.raises(ShapeError):
+        with pytest.raises(ConfigError):
             parse_intrinsics(bad, (480, 640))
 
 
@@ -64,7 +64,7 @@ def test_pose_cli_writes_overlays_and_json(
         assert image is not None and image.shape == (480, 640, 3)  # 320x240 drawn at 2x
     assert main([*args, "--model", str(weights), "-q"]) == 0
     assert "overlay" in capsys.readouterr().err
-    assert main(["pose", str(folder), "--intrinsics", "1,2"]) == 6
+    assert main(["pose", str(folder), "--intrinsics", "1,2"]) == ConfigError.exit_code
     assert main(["pose", str(tmp_path / "none.png"), "--intrinsics", "1,1,1,1"]) == 7
 
 

@@ -42,7 +42,6 @@ def test_imu_sample_keeps_values_and_is_read_only() -> None:
         {"accel_S": ["a", "b", "c"]},
         {"stamp_ns": 1.5},
         {"stamp_ns": True},
-        {"frame_id": 3},
     ],
 )
 def test_imu_sample_rejects_bad_fields(kwargs: dict) -> None:
@@ -56,6 +55,11 @@ def test_imu_sample_rejects_bad_fields(kwargs: dict) -> None:
     fields.update(kwargs)
     with pytest.raises(ShapeError):
         ImuSample(**fields)
+
+
+def test_imu_sample_frame_id_must_be_a_string() -> None:
+    with pytest.raises(TypeError, match="frame_id must be a str"):
+        ImuSample(stamp_ns=1, frame_id=3, q_G_S=[1, 0, 0, 0], gyro_S=[0, 0, 0], accel_S=[0, 0, 0])
 
 
 def test_images_require_exact_dtype() -> None:
@@ -72,7 +76,7 @@ def test_images_require_exact_dtype() -> None:
 def test_glove_channels_become_float32_and_sequence_is_uint32() -> None:
     s = GloveSample(0, "glove", 5, np.arange(44))
     assert s.channels.dtype == np.float32 and s.channels.shape == (44,)
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         GloveSample(0, "glove", 2**32, np.zeros(44))
     with pytest.raises(ShapeError):
         GloveSample(0, "glove", 1, np.zeros((4, 11)))
@@ -86,7 +90,7 @@ def test_hand_joints_visibility_and_view_state() -> None:
         HandJointsSample(0, "G", np.zeros((23, 3)), np.full(23, 2), 3)
     with pytest.raises(ShapeError):
         HandJointsSample(0, "G", np.zeros((23, 3)), np.ones(22, bool), 3)
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         HandJointsSample(0, "G", np.zeros((23, 3)), np.ones(23, bool), 7)
 
 

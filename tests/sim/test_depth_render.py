@@ -358,7 +358,7 @@ def test_bad_inputs_raise() -> None:
         Box(np.zeros(3), np.diag([1.0, 1.0, -1.0]), np.ones(3))
     with pytest.raises(ConfigError):
         DepthNoise(min_range_m=2.0, max_range_m=1.0)
-    with pytest.raises(ShapeError):
+    with pytest.raises(TypeError):
         render_depth("not a scene", INTR, rng())  # type: ignore[arg-type]
 
 

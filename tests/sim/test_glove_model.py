@@ -136,7 +136,7 @@ def test_stream_blocks_match_one_call_and_drift_carries_over() -> None:
     parts = [stream.step_block(angles[a:b], t[a:b]) for a, b in ((0, 1), (1, 250), (250, 600))]
     np.testing.assert_array_equal(np.concatenate(parts), whole)
     assert np.any(stream.drift_pF != 0.0)
-    with pytest.raises(ShapeError, match="continue"):
+    with pytest.raises(ValueError, match="continue"):
         stream.step_block(angles[:5], t[:5])
 
 

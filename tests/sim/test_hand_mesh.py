@@ -18,7 +18,7 @@ from handctl.body.hand import (
     phalanx_rotations,
     sample_angles,
 )
-from handctl.errors import ConfigError, ShapeError
+from handctl.errors import ConfigError
 from handctl.geometry.camera import CameraIntrinsics, realsense_d435_depth
 from handctl.sim.depth_render import DepthNoise, Scene, Surface, render_depth
 from handctl.sim.hand_mesh import MeshShape, load_hand_mesh, pose_hand_mesh
@@ -131,7 +131,7 @@ def test_posed_mesh_keeps_the_subjects_bone_lengths() -> None:
 
 
 def test_mesh_shape_rejects_absurd_factors() -> None:
-    with pytest.raises(ShapeError, match="girth"):
+    with pytest.raises(ValueError, match="girth"):
         MeshShape(girth=5.0)
 
 

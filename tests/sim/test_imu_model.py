@@ -229,7 +229,7 @@ def test_bad_inputs_raise_clear_errors() -> None:
         simulate_imu(t, q[:, :3], p, rng)
     with pytest.raises(ShapeError, match="p_G"):
         simulate_imu(t, q, p[:-1], rng)
-    with pytest.raises(ShapeError, match="t_ns"):
+    with pytest.raises(ValueError, match="t_ns"):
         simulate_imu(t[::-1].copy(), q, p, rng)
     with pytest.raises(ShapeError, match="t_ns"):
         simulate_imu(t.astype(float), q, p, rng)
@@ -237,7 +237,7 @@ def test_bad_inputs_raise_clear_errors() -> None:
         ImuNoise(gyro_noise_rad_s=-1.0)
     sim = ImuSimulator(ImuNoise(), rng)
     sim.step_block(t[:10], q[:10])
-    with pytest.raises(ShapeError, match="continue"):
+    with pytest.raises(ValueError, match="continue"):
         sim.step_block(t[5:15], q[5:15])
 
 

@@ -118,7 +118,7 @@ def test_movehold_reaches_and_holds_every_key() -> None:
     np.testing.assert_allclose(
         mh(np.array([0.0, 0.2, 0.4, 1.0, 1.5, 3.0, 5.0]))[:, 0], [0, 0, 0, 2, 2, -1, -1], atol=1e-12
     )
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         MoveHold(np.array([0.0, 1.0]), np.zeros((2, 1)), np.array([1.5, 0.0]))
 
 
@@ -134,7 +134,7 @@ def test_crossfade_and_pulses_are_convex_mixtures() -> None:
     pulses = Pulses(a, np.array([[0.5, 0.8, 1.2, 1.5]]), np.array([[3.0]]))
     p = pulses(t)[:, 0]
     assert p.max() == pytest.approx(3.0) and p[0] == 0.0 and p[-1] == 0.0
-    with pytest.raises(ShapeError):
+    with pytest.raises(ValueError):
         Crossfade((a, b), np.array([[2.0, 1.0]]))
 
 
