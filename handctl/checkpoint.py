@@ -67,7 +67,15 @@ def load_torch_file(path: str | Path, *, device: str = "cpu", what: str = "check
         raise ConfigError(
             f"cannot load {what} {p}: not a plain state dict ({_first_line(exc)[:120]})"
         ) from None
-    except (RuntimeError, OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+    except (
+        RuntimeError,
+        OSError,
+        ValueError,
+        EOFError,
+        zipfile.BadZipFile,
+        KeyError,
+        IndexError,  # the unpickler's stack on random bytes: about 5 % of random 4 KiB files
+    ) as exc:
         raise ConfigError(f"cannot load {what} {p}: {_first_line(exc)}") from None
 
 

@@ -92,3 +92,15 @@ def test_a_torch_file_that_is_a_pickle_or_garbage_is_one_line(tmp_path: Path, pa
     with pytest.raises(ConfigError, match="cannot load") as info:
         load_torch_file(path, what="model")
     _one_line(info)
+
+
+def test_random_bytes_are_one_line_whatever_the_unpickler_trips_on(tmp_path: Path) -> None:
+    """Seeded random 4 KiB files: torch's weights-only unpickler fails on them with
+    UnpicklingError, IndexError (about 5 %), UnicodeDecodeError or KeyError; each is one line."""
+    rng = np.random.default_rng(0)
+    path = tmp_path / "m.pt"
+    for _ in range(200):
+        path.write_bytes(rng.bytes(4096))
+        with pytest.raises(ConfigError, match="cannot load") as info:
+            load_torch_file(path, what="model")
+        _one_line(info)
