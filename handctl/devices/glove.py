@@ -533,14 +533,8 @@ class GloveDevice(Device):
         self._last_frame_s = time.monotonic()
         out: list[Reading] = []
         for frame in frames:
-            try:
-                channels = frame.channels() if frame.type == FrameType.SAMPLE else None
-                info = frame.info() if frame.type == FrameType.INFO else None
-            except ValueError as exc:  # framed and checksummed right, filled wrong
-                raise DeviceError(
-                    f"{self.name}: malformed frame from the glove on {transport.description}: {exc}"
-                ) from None
-            if channels is not None:
+            if frame.type == FrameType.SAMPLE:
+                channels = frame.channels()
                 if channels.size != cfg.channels:
                     raise DeviceError(
                         f"{self.name}: the glove on {transport.description} sends "
@@ -556,8 +550,8 @@ class GloveDevice(Device):
                     channels=channels,
                 )
                 out.append(Reading(cfg.topic, sample, arrived_ns))
-            elif info is not None:
-                self._on_info(info, transport)
+            elif frame.type == FrameType.INFO:
+                self._on_info(frame.info(), transport)
             else:
                 self._counts["other_frames"] += 1
         return out

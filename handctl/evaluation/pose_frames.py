@@ -129,7 +129,6 @@ def parse_intrinsics(text: str, shape: tuple[int, int]) -> CameraIntrinsics:
     ConfigError
         Not four numbers, or focal lengths that are not positive.
     """
-
     try:
         fx, fy, cx, cy = (float(v) for v in text.split(","))
     except ValueError:
