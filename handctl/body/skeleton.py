@@ -101,7 +101,9 @@ class SegmentLengths:
         Raises
         ------
         ShapeError
-            If ``a`` is not six positive finite numbers.
+            If ``a`` is not six finite numbers.
+        ValueError
+            If one of them is not positive.
         """
         arr = check_finite(a, "lengths")
         if arr.shape != (6,):

@@ -505,7 +505,9 @@ def fit_glove_recalibration(
     Raises
     ------
     ShapeError
-        Mismatched shapes, a ridge <= 0, a negative ``mean_weight``, or too few usable frames.
+        Mismatched shapes, or too few usable frames.
+    ValueError
+        A ridge <= 0 or a negative ``mean_weight``.
     """
     g, t = _fit_rows(glove, truth, names=("glove", "truth"))
     _check_weights(ridge, mean_weight)
@@ -552,8 +554,9 @@ def fit_merge_weights(
     Raises
     ------
     ShapeError
-        Mismatched shapes, bad values (as :func:`merge_features`), a ridge <= 0, a negative
-        ``mean_weight``, or too few frames.
+        Mismatched shapes, bad values (as :func:`merge_features`), or too few frames.
+    ValueError
+        A ridge <= 0 or a negative ``mean_weight``.
     """
     g, _, t, _ = _fit_rows(
         glove, depth, truth, alpha_angle, names=("glove", "depth", "truth", "alpha_angle")
