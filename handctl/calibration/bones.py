@@ -195,7 +195,7 @@ class BoneCalibration:
                 frames_total=int(d["frames_total"]),
                 min_alpha=float(d["min_alpha"]),
             )
-        except (TypeError, ValueError, ShapeError) as exc:
+        except (TypeError, ValueError) as exc:  # ShapeError is a ValueError
             raise CalibrationError(f"bad bone calibration: {exc}") from None
 
 

@@ -359,7 +359,7 @@ class NposeCalibration:
                 n_samples={k: int(v["n_samples"]) for k, v in imus.items()},
                 spread_deg={k: float(v["spread_deg"]) for k, v in imus.items()},
             )
-        except (KeyError, TypeError, ValueError, ShapeError) as exc:
+        except (KeyError, TypeError, ValueError) as exc:  # ShapeError is a ValueError
             raise CalibrationError(f"bad N-pose calibration record: {exc}") from None
 
 

@@ -386,7 +386,7 @@ class LearnedMerge:
             )
         except KeyError as exc:
             raise ConfigError(f"learned merge lacks the key {exc.args[0]!r}") from None
-        except (ShapeError, TypeError, ValueError) as exc:
+        except (TypeError, ValueError) as exc:  # ShapeError is a ValueError
             raise ConfigError(f"learned merge: {exc}") from None
 
     def save(self, path: str | Path) -> Path:

@@ -174,7 +174,7 @@ class LabelPrior:
             )
         except KeyError as exc:
             raise ConfigError(f"{source}: missing {exc.args[0]!r}") from None
-        except (ShapeError, TypeError, ValueError) as exc:
+        except (TypeError, ValueError) as exc:  # ShapeError is a ValueError
             raise ConfigError(f"{source}: {exc}") from None
 
     def save(self, path: str | Path) -> Path:

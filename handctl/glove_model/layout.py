@@ -103,7 +103,7 @@ class GloveLayout:
                 tuple(record["grid_shape"]),  # type: ignore[arg-type]
                 np.asarray(record["grid_index"], dtype=np.int64).reshape(-1, 2),
             )
-        except (ShapeError, TypeError, ValueError, OverflowError) as exc:
+        except (TypeError, ValueError, OverflowError) as exc:  # ShapeError is a ValueError
             raise SessionFormatError(f"glove layout record is invalid: {exc}") from None
 
     def as_record(self) -> dict[str, Any]:
